@@ -1,0 +1,1 @@
+"""vststream.wire"""

@@ -43,7 +43,8 @@ def helical_to_matrix(v: npt.ArrayLike) -> FloatArray:
     c = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
     k = skew(a)
     eye = np.broadcast_to(np.eye(3), k.shape)
-    return eye + s[..., None, None] * k + c[..., None, None] * (k @ k)
+    out: FloatArray = eye + s[..., None, None] * k + c[..., None, None] * (k @ k)
+    return out
 
 
 def quat_to_matrix(q: npt.ArrayLike) -> FloatArray:
@@ -137,7 +138,8 @@ def helical_to_quat(v: npt.ArrayLike) -> FloatArray:
     half = 0.5 * theta
     s = np.where(small, 0.5 - theta * theta / 48.0, np.sin(half) / safe)
     q = np.concatenate([a * s[..., None], np.cos(half)[..., None]], axis=-1)
-    return np.where(q[..., 3:4] < 0, -q, q)
+    out: FloatArray = np.where(q[..., 3:4] < 0, -q, q)
+    return out
 
 
 def matrix_to_helical(m: npt.ArrayLike) -> FloatArray:
@@ -151,4 +153,5 @@ def orthonormalize(m: npt.ArrayLike) -> FloatArray:
     u, _, vt = np.linalg.svd(r)
     d = np.sign(np.linalg.det(u @ vt))
     u[..., :, -1] *= d[..., None]
-    return u @ vt
+    out: FloatArray = u @ vt
+    return out

@@ -106,7 +106,8 @@ def matrix_to_quat(m: npt.ArrayLike) -> FloatArray:
         q[i, 2] = 0.25 * s
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     q[q[:, 3] < 0] *= -1.0
-    return q.reshape(*shape, 4)
+    out: FloatArray = q.reshape(*shape, 4)
+    return out
 
 
 def quat_to_helical(q: npt.ArrayLike) -> FloatArray:

@@ -127,7 +127,8 @@ def quat_to_helical(q: npt.ArrayLike) -> FloatArray:
         2.0 / safe_w * (1.0 - (n * n) / (3.0 * safe_w * safe_w)),
         2.0 * np.arctan2(n, w) / safe_n,
     )
-    return v * factor[..., None]
+    out: FloatArray = v * factor[..., None]
+    return out
 
 
 def helical_to_quat(v: npt.ArrayLike) -> FloatArray:

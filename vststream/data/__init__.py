@@ -1,0 +1,1 @@
+"""Bundled data files (the demo model)."""

@@ -1,0 +1,293 @@
+"""The composition root of ``vststream serve``: build everything from a ``Config`` and run it.
+
+Start order (mopidy's pattern): models → processors → publishers (listening) → sources → the
+pipeline tasks, all in one ``asyncio.TaskGroup``. On SIGTERM/SIGINT: stop the sources, let the
+in-flight frame drain, close the publishers in reverse order (WebSocket clients get 1001, the
+recordings are flushed and closed), exit 0 within about a second; a second signal exits at once.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import importlib
+import logging
+import os
+import signal
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from vststream.config import DEMO_MODEL, Config, parse_host_port
+from vststream.errors import ConfigError, VstStreamError
+from vststream.kinematics.tree import Skeleton
+from vststream.metrics import Registry
+from vststream.pipeline.runner import Pipeline, Processor, Route, SourceSlot
+from vststream.publishers.base import Publisher, SubjectTopology
+from vststream.publishers.recorder import RecordPublisher, RecordSettings
+from vststream.publishers.udp import UdpPublisher, UdpSettings
+from vststream.publishers.websocket import WebSocketPublisher, WebSocketSettings
+from vststream.sources.base import Source
+from vststream.wire.pose_json import MarkerPlacement
+
+log = logging.getLogger(__name__)
+
+#: Exit status when a second signal forces an immediate exit.
+FORCED_EXIT_STATUS = 1
+#: Most time given to the in-flight frames on shutdown (s).
+DRAIN_TIMEOUT_S = 0.3
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Subject:
+    name: str
+    skeleton: Skeleton
+
+
+def load_subjects(models: Sequence[str]) -> list[Subject]:
+    """Load and compile every model; ``"demo"`` is the bundled demo subject."""
+    from vststream import kinematics, template
+
+    out: list[Subject] = []
+    for m in models:
+        model = template.load_demo() if m == DEMO_MODEL else template.load(m)
+        skel = kinematics.compile(model)
+        out.append(Subject(name=skel.name, skeleton=skel))
+    names = [s.name for s in out]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ConfigError([f"models: subject name(s) {dup} appear more than once"])
+    return out
+
+
+def topology_of(skel: Skeleton) -> SubjectTopology:
+    parents = [None if p < 0 else skel.segment_names[int(p)] for p in skel.parent]
+    return SubjectTopology(
+        name=skel.name,
+        segments=tuple(zip(skel.segment_names, parents)),
+        markers=tuple(skel.marker_names),
+        sticks=tuple((skel.marker_names[int(a)], skel.marker_names[int(b)]) for a, b in skel.sticks),
+    )
+
+
+def marker_positions_of(skel: Skeleton) -> dict[str, MarkerPlacement]:
+    local = skel.marker_local.tolist()
+    return {
+        m: MarkerPlacement(segment=skel.segment_names[int(skel.marker_segment[i])], position=tuple(local[i]))
+        for i, m in enumerate(skel.marker_names)
+    }
+
+
+def default_processor_factory(subjects: Sequence[Subject]) -> Processor:
+    """The labeler + solver (``vststream.labeling.processor.FrameProcessor``)."""
+    mod = importlib.import_module("vststream.labeling.processor")
+    proc: Processor = mod.FrameProcessor([(s.name, s.skeleton) for s in subjects])
+    return proc
+
+
+def default_source_factory(url: str) -> Callable[[], Source]:
+    """A factory building (not opening) the source of ``url`` through the source registry."""
+    mod = importlib.import_module("vststream.sources.registry")
+
+    def make() -> Source:
+        src: Source = mod.open_source(url)
+        return src
+
+    return make
+
+
+class Daemon:
+    def __init__(
+        self,
+        cfg: Config,
+        *,
+        processor_factory: Callable[[Sequence[Subject]], Processor] = default_processor_factory,
+        source_factory: Callable[[str], Callable[[], Source]] = default_source_factory,
+        announce: Callable[[str], None] | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.processor_factory = processor_factory
+        self.source_factory = source_factory
+        self.announce = announce or (lambda s: print(s, flush=True))
+        self.metrics = Registry()
+        self.stop_event = asyncio.Event()
+        self.signals = 0
+        self.pipeline: Pipeline | None = None
+        self.websocket: WebSocketPublisher | None = None
+        self.recorder: RecordPublisher | None = None
+        self.publishers: list[Publisher] = []
+        self._started = time.monotonic()
+
+    # -- health ----------------------------------------------------------------------------
+
+    def health(self) -> tuple[bool, str]:
+        stale = float(self.cfg.get("health", "stale_after_s"))
+        p = self.pipeline
+        if p is None:
+            return False, "starting"
+        last = p.last_frame_monotonic
+        now = time.monotonic()
+        if last is None:
+            return False, f"no frame received yet ({now - self._started:.1f} s since start)"
+        age = now - last
+        if age > stale:
+            return False, f"source silent for {age:.1f} s (threshold {stale:g} s)"
+        return True, f"ok: {p.frames_out} frames published, last input {age * 1000:.0f} ms ago"
+
+    # -- signals ---------------------------------------------------------------------------
+
+    def _on_signal(self, signame: str) -> None:
+        self.signals += 1
+        if self.signals == 1:
+            log.info("%s received: shutting down (send it again to exit at once)", signame)
+            self.stop_event.set()
+        else:
+            log.warning("second %s: exiting now", signame)
+            with contextlib.suppress(Exception):
+                if self.recorder is not None:
+                    self.recorder.flush()
+            os._exit(FORCED_EXIT_STATUS)
+
+    def request_stop(self) -> None:
+        self.stop_event.set()
+
+    # -- building --------------------------------------------------------------------------
+
+    def _build_publishers(self, subjects: Sequence[Subject]) -> None:
+        cfg = self.cfg
+        ws = cfg.values["websocket"]
+        if ws["enabled"]:
+            host, port = parse_host_port(ws["listen"])
+            self.websocket = WebSocketPublisher(
+                WebSocketSettings(
+                    host=host, port=port, token=ws["token"] or None,
+                    allowed_origins=tuple(ws["allowed_origins"]),
+                    tls_cert=ws["tls_cert"] or None, tls_key=ws["tls_key"] or None,
+                    compression=ws["compression"], max_message_bytes=ws["max_message_bytes"],
+                    ping_interval_s=ws["ping_interval_s"] or None, ping_timeout_s=ws["ping_timeout_s"] or None,
+                    stall_timeout_s=float(ws["stall_timeout_s"]), max_clients=ws["max_clients"],
+                ),
+                metrics=self.metrics,
+                health=self.health,
+                marker_positions={s.name: marker_positions_of(s.skeleton) for s in subjects},
+            )
+            self.publishers.append(self.websocket)
+        udp = cfg.values["udp"]
+        if udp["targets"]:
+            targets = tuple(parse_host_port(t) for t in udp["targets"])
+            self.publishers.append(
+                UdpPublisher(
+                    UdpSettings(targets=targets, multicast=udp["multicast"], multicast_ttl=udp["multicast_ttl"]),
+                    metrics=self.metrics,
+                )
+            )
+        rec = cfg.values["record"]
+        if rec["directory"]:
+            self.recorder = RecordPublisher(
+                RecordSettings(
+                    directory=rec["directory"], raw=rec["raw"], solved=rec["solved"],
+                    rotate_bytes=int(float(rec["rotate_mb"]) * 1024 * 1024),
+                    flush_interval_s=float(rec["flush_interval_s"]),
+                ),
+                metrics=self.metrics,
+            )
+            self.publishers.append(self.recorder)
+
+    def _build_pipeline(self, subjects: Sequence[Subject]) -> Pipeline:
+        urls: list[str] = list(self.cfg.get("", "sources"))
+        slots = [SourceSlot(url=u, factory=self.source_factory(u)) for u in urls]
+        if self.cfg.get("pipeline", "merge") == "per-subject":
+            routes = [Route(sources=(i,), processor=self.processor_factory([s])) for i, s in enumerate(subjects)]
+        else:
+            routes = [Route(sources=tuple(range(len(slots))), processor=self.processor_factory(subjects))]
+        taps = [self.recorder.record_raw] if self.recorder is not None and self.recorder.settings.raw else []
+        return Pipeline(
+            sources=slots, routes=routes, publishers=self.publishers, metrics=self.metrics, raw_taps=taps,
+            merge_window_us=int(self.cfg.get("pipeline", "merge_window_us")),
+            restart_sources=bool(self.cfg.get("pipeline", "restart_sources")),
+        )
+
+    # -- running ---------------------------------------------------------------------------
+
+    async def run(self) -> int:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.add_signal_handler(sig, self._on_signal, sig.name)
+        try:
+            return await self._run()
+        finally:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                with contextlib.suppress(NotImplementedError, RuntimeError):
+                    loop.remove_signal_handler(sig)
+
+    async def _run(self) -> int:
+        subjects = load_subjects(self.cfg.get("", "models"))
+        self._build_publishers(subjects)
+        pipeline = self._build_pipeline(subjects)
+        self.pipeline = pipeline
+        topo = pipeline.topology() or [topology_of(s.skeleton) for s in subjects]
+        opened: list[Publisher] = []
+        try:
+            for p in self.publishers:
+                await p.open()
+                opened.append(p)
+                p.set_topology(topo)
+            await pipeline.open_sources()
+            self._announce(subjects)
+            async with asyncio.TaskGroup() as tg:
+                tasks = pipeline.start(tg)
+                await self.stop_event.wait()
+                log.info("stopping sources")
+                pipeline.stop_sources()
+                _, pending = await asyncio.wait(tasks, timeout=DRAIN_TIMEOUT_S)
+                for t in pending:
+                    t.cancel()
+        finally:
+            if self.pipeline is not None:
+                await pipeline.close_sources()
+            for p in reversed(opened):
+                try:
+                    await p.aclose()
+                except Exception:
+                    log.exception("closing publisher %s", type(p).__name__)
+        log.info("stopped: %d frames published", pipeline.frames_out)
+        return 0
+
+    def _announce(self, subjects: Sequence[Subject]) -> None:
+        names = ", ".join(s.name for s in subjects)
+        srcs = ", ".join(self.cfg.get("", "sources"))
+        self.announce(f"vststream: subjects {names}; sources {srcs}")
+        if self.websocket is not None:
+            url = self.websocket.url
+            http_url = url.replace("wss://", "https://").replace("ws://", "http://")
+            self.announce(f"vststream: viewer   {http_url}/")
+            self.announce(f"vststream: websocket {url}")
+            self.announce(f"vststream: health   {http_url}/healthz   metrics {http_url}/metrics")
+        for p in self.publishers:
+            if isinstance(p, UdpPublisher):
+                self.announce("vststream: udp out  " + ", ".join(f"{h}:{pt}" for h, pt in p.settings.targets))
+            if isinstance(p, RecordPublisher):
+                self.announce(f"vststream: recording into {p.settings.directory}")
+
+
+def _first_leaf(exc: BaseException) -> BaseException:
+    while isinstance(exc, BaseExceptionGroup) and exc.exceptions:
+        exc = exc.exceptions[0]
+    return exc
+
+
+def run_daemon(cfg: Config, **kwargs: Any) -> int:
+    """Run until stopped; user errors propagate as ``VstStreamError`` (unwrapped from task groups)."""
+    try:
+        return asyncio.run(Daemon(cfg, **kwargs).run())
+    except BaseExceptionGroup as group:
+        leaf = _first_leaf(group)
+        if isinstance(leaf, VstStreamError):
+            raise leaf from None
+        if isinstance(leaf, OSError):
+            print(f"vststream serve: error: {leaf}", file=sys.stderr)
+            return 1
+        raise

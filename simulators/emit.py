@@ -1,0 +1,422 @@
+"""Send simulated marker frames over a real transport, so every source can be tried without hardware.
+
+    python simulators/emit.py --transport udp --to 127.0.0.1:9000 [--model M] [--scenario walk]
+        [--rate 240] [--frames N] [--noise 1.0] [--occlusion 0.1] [--ghosts 3] [--seed 1]
+        [--truth truth.jsonl]
+    python simulators/emit.py --transport serial --pty            # prints "serial device: /dev/pts/N"
+    python simulators/emit.py --transport serial --device /dev/ttyUSB0 --baud 921600
+    python simulators/emit.py --transport can --interface slcan --pty   # prints "slcan device: /dev/pts/N"
+    python simulators/emit.py --transport can --interface virtual --channel ch0
+    python simulators/emit.py --record take.vstm --frames 2000
+
+Frames come from ``vststream.sim`` (``--scenario walk`` etc.) or, with ``--scenario synthetic``,
+from a small deterministic point cloud (``synthetic_frames``) that tests recompute to check what
+arrived. ``--fast`` sends as fast as the transport takes (capture times still 1/rate apart).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import pty
+import select
+import socket
+import sys
+import time
+import tty
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from vststream.frames import now_us
+from vststream.wire import can_frames, recording, serial_stream, vstm
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class EmitFrame:
+    """One frame to send: points (N, 3) mm, optional ids, frame number, capture time, ground truth."""
+
+    points: np.ndarray
+    frame: int
+    t_capture_us: int
+    ids: np.ndarray | None = None
+    truth: dict[str, Any] = field(default_factory=dict)
+
+
+#: Makes frame i (0-based). Swap it to send anything: tests pass their own.
+FrameSource = Callable[[int], EmitFrame]
+
+
+def synthetic_frames(
+    *,
+    n_points: int = 40,
+    seed: int = 1,
+    rate_hz: float = 240.0,
+    start_us: int = 0,
+    first_frame: int = 0,
+    with_ids: bool = False,
+) -> FrameSource:
+    """A deterministic moving point cloud: frame ``i`` is the same for the same arguments.
+
+    Coordinates are float32-representable (what VSTM carries), in a ±2 m x ±2 m x 0..2 m volume.
+    """
+    rng = np.random.default_rng(seed)
+    base = rng.uniform([-2000, -2000, 0], [2000, 2000, 2000], (n_points, 3))
+    phase = rng.uniform(0, 2 * np.pi, (n_points, 1))
+    amp = rng.uniform(5, 80, (n_points, 3))
+    ids = np.arange(n_points, dtype=np.int64) if with_ids else None
+
+    def make(i: int) -> EmitFrame:
+        t = i / rate_hz
+        pts = base + amp * np.sin(2 * np.pi * 0.8 * t + phase)
+        pts = pts.astype(np.float32).astype(np.float64)
+        return EmitFrame(points=pts, frame=first_frame + i, t_capture_us=start_us + round(t * 1e6), ids=ids)
+
+    return make
+
+
+def sim_frames(args: argparse.Namespace, start_us: int) -> FrameSource:
+    """Frames from ``vststream.sim`` (the simulator package)."""
+    try:
+        from vststream import sim as vsim
+    except ImportError as exc:  # pragma: no cover - depends on the simulator package
+        raise SystemExit(
+            f"emit.py: vststream.sim is not available ({exc}); use --scenario synthetic"
+        ) from exc
+    Simulator = getattr(vsim, "Simulator", None)
+    SimConfig = getattr(vsim, "SimConfig", None)
+    if Simulator is None or SimConfig is None:
+        raise SystemExit("emit.py: vststream.sim has no Simulator/SimConfig yet; use --scenario synthetic")
+    load = getattr(vsim, "load_model", None) or getattr(vsim, "load_skeletons", None)
+    if load is None:
+        raise SystemExit("emit.py: vststream.sim offers no model loader; use --scenario synthetic")
+    skeletons = load(args.model) if args.model else load(None)
+    cfg = SimConfig(
+        scenario=args.scenario,
+        rate_hz=args.rate,
+        noise_mm=args.noise,
+        occlusion=args.occlusion,
+        ghosts=args.ghosts,
+        seed=args.seed,
+    )
+    simulator = Simulator(skeletons, cfg)
+
+    def make(i: int) -> EmitFrame:
+        out = simulator.frame(i)
+        pts = np.asarray(getattr(out, "points", out[0] if isinstance(out, tuple) else out), dtype=np.float64)
+        truth = getattr(out, "truth", out[1] if isinstance(out, tuple) and len(out) > 1 else {})
+        t_us = start_us + round(i * 1e6 / args.rate)
+        return EmitFrame(points=pts, frame=i, t_capture_us=t_us, truth=_jsonable(truth))
+
+    return make
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return np.where(np.isfinite(obj), obj, None).tolist() if obj.dtype.kind == "f" else obj.tolist()
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if hasattr(obj, "__dataclass_fields__"):
+        return {k: _jsonable(getattr(obj, k)) for k in obj.__dataclass_fields__}
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+# -- transports -------------------------------------------------------------------------------------
+
+
+class Sender(Protocol):
+    def send(self, f: EmitFrame) -> None: ...
+    def close(self) -> None: ...
+
+
+class UdpSender:
+    def __init__(self, to: str) -> None:
+        host, _, port = to.rpartition(":")
+        host = host.strip("[]") or "127.0.0.1"
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        self.addr = (host, int(port))
+        self.sock = socket.socket(family, socket.SOCK_DGRAM)
+
+    def send(self, f: EmitFrame) -> None:
+        msg = vstm.encode(f.points, frame=f.frame, t_capture_us=f.t_capture_us, ids=f.ids)
+        self.sock.sendto(msg, self.addr)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def _host_connected(master_fd: int) -> bool:
+    p = select.poll()
+    p.register(master_fd, select.POLLHUP)
+    return not any(ev & select.POLLHUP for _, ev in p.poll(0))
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view) :]
+
+
+class PtySerialSender:
+    """Streams COBS frames into a new pty; waits for a reader to open the other end."""
+
+    def __init__(self, settle_s: float = 0.3) -> None:
+        self.master, slave = pty.openpty()
+        tty.setraw(slave)
+        self.device = os.ttyname(slave)
+        os.close(slave)
+        self.settle_s = settle_s
+        self._connected = False
+
+    def _wait_reader(self) -> None:
+        while not _host_connected(self.master):
+            self._connected = False
+            time.sleep(0.02)
+        if not self._connected:
+            time.sleep(self.settle_s)  # the reader flushes its input right after opening
+            self._connected = True
+
+    def send(self, f: EmitFrame) -> None:
+        self._wait_reader()
+        msg = vstm.encode(f.points, frame=f.frame, t_capture_us=f.t_capture_us, ids=f.ids)
+        with contextlib.suppress(OSError):
+            _write_all(self.master, serial_stream.encode_serial(msg))
+
+    def linger(self, seconds: float) -> None:
+        """Keep the pty open until the reader leaves or ``seconds`` pass (so it can drain)."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end and _host_connected(self.master):
+            time.sleep(0.02)
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError):
+            os.close(self.master)
+
+
+class DeviceSerialSender:
+    def __init__(self, device: str, baud: int) -> None:
+        import serial
+
+        self.port = serial.Serial(device, baudrate=baud)
+
+    def send(self, f: EmitFrame) -> None:
+        msg = vstm.encode(f.points, frame=f.frame, t_capture_us=f.t_capture_us, ids=f.ids)
+        self.port.write(serial_stream.encode_serial(msg))
+
+    def close(self) -> None:
+        self.port.flush()
+        self.port.close()
+
+
+class SlcanPtySender:
+    def __init__(self) -> None:
+        from slcan_emulator import SlcanEmulator
+
+        self.emu = SlcanEmulator.on_new_pty()
+        self.device = self.emu.device
+        self.emu.start()
+
+    def send(self, f: EmitFrame) -> None:
+        while not self.emu.wait_open(0.1):
+            pass
+        msgs = can_frames.encode_can(f.points, frame=f.frame, t_capture_us=f.t_capture_us, ids=f.ids)
+        with contextlib.suppress(OSError):
+            self.emu.send_many(msgs)
+
+    def linger(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end and self.emu.is_open.is_set():
+            time.sleep(0.02)
+
+    def close(self) -> None:
+        self.emu.close()
+
+
+class CanBusSender:
+    """Any python-can interface (``virtual`` is per process: use it from the same process)."""
+
+    def __init__(self, interface: str, channel: str, bitrate: int | None = None, bus: Any = None) -> None:
+        import can
+
+        self._can = can
+        kwargs: dict[str, Any] = {}
+        if bitrate:
+            kwargs["bitrate"] = bitrate
+        self.bus = bus if bus is not None else can.Bus(interface=interface, channel=channel, **kwargs)
+        self._own = bus is None
+
+    def send(self, f: EmitFrame) -> None:
+        for aid, data in can_frames.encode_can(
+            f.points, frame=f.frame, t_capture_us=f.t_capture_us, ids=f.ids
+        ):
+            msg = self._can.Message(arbitration_id=aid, data=data, is_extended_id=True)
+            for _ in range(1000):
+                try:
+                    self.bus.send(msg, timeout=0.1)
+                    break
+                except self._can.CanOperationError:  # transmit buffer full: wait for the bus
+                    time.sleep(0.001)
+
+    def close(self) -> None:
+        if self._own:
+            self.bus.shutdown()
+
+
+class RecordSender:
+    def __init__(self, path: str, start_us: int) -> None:
+        self.writer = recording.RecordingWriter(path, start_us)
+
+    def send(self, f: EmitFrame) -> None:
+        self.writer.write(vstm.encode(f.points, frame=f.frame, t_capture_us=f.t_capture_us, ids=f.ids))
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+# -- main loop --------------------------------------------------------------------------------------
+
+
+def frames_to_send(source: FrameSource, n_frames: int) -> Iterator[EmitFrame]:
+    i = 0
+    while n_frames <= 0 or i < n_frames:
+        yield source(i)
+        i += 1
+
+
+def stream(
+    sender: Sender,
+    source: FrameSource,
+    *,
+    n_frames: int,
+    rate_hz: float,
+    fast: bool,
+    truth_path: str | None = None,
+) -> int:
+    """Send ``n_frames`` (0 = until interrupted) paced at ``rate_hz`` unless ``fast``; returns frames sent."""
+    truth = open(truth_path, "w") if truth_path else None  # noqa: SIM115
+    sent = 0
+    t0 = time.monotonic()
+    try:
+        for f in frames_to_send(source, n_frames):
+            if not fast:
+                delay = t0 + sent / rate_hz - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+            sender.send(f)
+            if truth is not None:
+                row = {
+                    "frame": f.frame,
+                    "t_capture_us": f.t_capture_us,
+                    "points": f.points.tolist(),
+                    **f.truth,
+                }
+                truth.write(json.dumps(row) + "\n")
+            sent += 1
+    finally:
+        if truth is not None:
+            truth.close()
+    return sent
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="emit.py", description=__doc__.split("\n\n")[0])
+    p.add_argument("--transport", choices=["udp", "serial", "can"], default=None)
+    p.add_argument("--to", default="127.0.0.1:9000", help="UDP destination HOST:PORT ([::1]:PORT for IPv6)")
+    p.add_argument(
+        "--pty", action="store_true", help="serial/slcan: create a pseudo-terminal and print its name"
+    )
+    p.add_argument("--device", help="serial device to write to")
+    p.add_argument("--baud", type=int, default=921_600)
+    p.add_argument(
+        "--interface", default="virtual", help="python-can interface (slcan, virtual, socketcan, ...)"
+    )
+    p.add_argument("--channel", default="ch0")
+    p.add_argument("--bitrate", type=int, default=None)
+    p.add_argument("--record", metavar="TAKE.vstm", help="write a .vstm recording instead of sending")
+    p.add_argument("--model", default=None)
+    p.add_argument(
+        "--scenario", default="walk", help="simulator scenario, or 'synthetic' for a plain point cloud"
+    )
+    p.add_argument("--points", type=int, default=40, help="points per frame (synthetic scenario)")
+    p.add_argument("--ids", action="store_true", help="send point ids (synthetic scenario)")
+    p.add_argument("--rate", type=float, default=240.0)
+    p.add_argument("--fast", action="store_true", help="do not pace; capture times stay 1/rate apart")
+    p.add_argument("--frames", type=int, default=0, help="frames to send (0 = until interrupted)")
+    p.add_argument("--noise", type=float, default=1.0)
+    p.add_argument("--occlusion", type=float, default=0.1)
+    p.add_argument("--ghosts", type=int, default=3)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--truth", metavar="truth.jsonl", default=None)
+    p.add_argument("--start-us", type=int, default=None, help="capture time of frame 0 (default: now)")
+    p.add_argument(
+        "--linger", type=float, default=5.0, help="pty modes: seconds to keep the pty open at the end"
+    )
+    return p
+
+
+def make_sender(args: argparse.Namespace, start_us: int) -> Sender:
+    if args.record:
+        return RecordSender(args.record, start_us)
+    if args.transport == "udp":
+        return UdpSender(args.to)
+    if args.transport == "serial":
+        if args.pty:
+            s = PtySerialSender()
+            print(f"serial device: {s.device}", flush=True)
+            return s
+        if not args.device:
+            raise SystemExit("emit.py: --transport serial needs --pty or --device DEV")
+        return DeviceSerialSender(args.device, args.baud)
+    if args.transport == "can":
+        if args.interface == "slcan" and args.pty:
+            c = SlcanPtySender()
+            print(f"slcan device: {c.device}", flush=True)
+            return c
+        return CanBusSender(args.interface, args.channel, args.bitrate)
+    raise SystemExit("emit.py: give --transport udp|serial|can or --record FILE")
+
+
+def run(args: argparse.Namespace, source: FrameSource | None = None) -> int:
+    start_us = now_us() if args.start_us is None else args.start_us
+    if source is None:
+        if args.scenario == "synthetic":
+            source = synthetic_frames(
+                n_points=args.points, seed=args.seed, rate_hz=args.rate, start_us=start_us, with_ids=args.ids
+            )
+        else:
+            source = sim_frames(args, start_us)
+    sender = make_sender(args, start_us)
+    try:
+        sent = stream(
+            sender, source, n_frames=args.frames, rate_hz=args.rate, fast=args.fast, truth_path=args.truth
+        )
+        linger = getattr(sender, "linger", None)
+        if linger is not None:
+            linger(args.linger)
+    except KeyboardInterrupt:
+        return 130
+    finally:
+        sender.close()
+    print(f"sent {sent} frames", file=sys.stderr, flush=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run(build_parser().parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,561 @@
+"""The numba fit kernel: Levenberg–Marquardt on one subject's joint state, all in one call.
+
+``nb_fit`` runs FK, the analytic Jacobian (``vststream.kinematics.jacobian``), the normal
+equations with per-marker 3×3 weights and the MAP prior, a damped Cholesky solve, the exp-map
+update, the accept/reject test and finally the per-DOF determinacy test, without returning to
+Python. ``vststream.solving.reference`` is the same algorithm in numpy; the tests compare them.
+
+Algorithm (both backends):
+
+- cost(q) = Σ_m u_m r_mᵀ W_m r_m + eᵀ Λ e + Σ_i h_i (q_i − q0_i)², r_m = observed − model,
+  W_m = R_s W_local,m R_sᵀ, e = q − MEAN, Λ = prior information, h = optional hold information.
+- step: (H + λ diag(H) + floor) δ = g with H = Jᵀ W J + Pᵀ (Λ + diag h) P,
+  g = Jᵀ W r − Pᵀ (Λ e + h ∘ (q − q0)), P = ∂q/∂δ; locked DOFs are removed (identity rows).
+- the step is scaled so no entry exceeds ``step_limit``; a step that does not lower the cost is
+  rejected (λ × 10) and the state is kept, so the cost never rises; accepted steps lower λ.
+- converged when the largest scaled step entry (radians, or mm / length scale) < tolerance.
+- determinacy: marginal data-only variance of every free DOF, diag((H_data + ridge)⁻¹), against
+  ``det_var_max``; a segment is occluded when one of its free DOFs is not determined, its
+  parent is occluded, or fewer of its own markers than ``min_own`` are seen.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+from vststream.kinematics.jacobian import (
+    KIND_TRANS,
+    nb_dof_axes,
+    nb_forward,
+    nb_left_jacobian,
+    njit,
+)
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
+
+LAMBDA0 = 1e-3
+LAMBDA_MIN = 1e-7
+LAMBDA_MAX = 1e10
+LAMBDA_DOWN = 0.3
+LAMBDA_UP = 10.0
+_SMALL = 1e-6
+
+#: stats vector written by the kernels
+STAT_ITERATIONS, STAT_CONVERGED, STAT_COST, STAT_N_USED, STAT_FRAC_DETERMINED, STAT_RMS = range(6)
+N_STATS = 6
+
+
+@njit
+def nb_cost(
+    marker_segment: IntArray,
+    seg_R: FloatArray,
+    markers: FloatArray,
+    observed: FloatArray,
+    used: BoolArray,
+    user_w: FloatArray,
+    w_local: FloatArray,
+    q: FloatArray,
+    qs: FloatArray,
+    free: BoolArray,
+    prior_info: FloatArray,
+    prior_mean: FloatArray,
+    hold_info: FloatArray,
+) -> float:
+    c = 0.0
+    for m in range(marker_segment.shape[0]):
+        if not used[m]:
+            continue
+        s = marker_segment[m]
+        r0 = observed[m, 0] - markers[m, 0]
+        r1 = observed[m, 1] - markers[m, 1]
+        r2 = observed[m, 2] - markers[m, 2]
+        # residual in the segment frame
+        l0 = seg_R[s, 0, 0] * r0 + seg_R[s, 1, 0] * r1 + seg_R[s, 2, 0] * r2
+        l1 = seg_R[s, 0, 1] * r0 + seg_R[s, 1, 1] * r1 + seg_R[s, 2, 1] * r2
+        l2 = seg_R[s, 0, 2] * r0 + seg_R[s, 1, 2] * r1 + seg_R[s, 2, 2] * r2
+        acc = 0.0
+        acc += l0 * (w_local[m, 0, 0] * l0 + w_local[m, 0, 1] * l1 + w_local[m, 0, 2] * l2)
+        acc += l1 * (w_local[m, 1, 0] * l0 + w_local[m, 1, 1] * l1 + w_local[m, 1, 2] * l2)
+        acc += l2 * (w_local[m, 2, 0] * l0 + w_local[m, 2, 1] * l1 + w_local[m, 2, 2] * l2)
+        c += user_w[m] * acc
+    d = q.shape[0]
+    for i in range(d):
+        if not free[i]:
+            continue
+        ei = q[i] - prior_mean[i]
+        acc = 0.0
+        for j in range(d):
+            if prior_info[i, j] != 0.0:
+                acc += prior_info[i, j] * (q[j] - prior_mean[j])
+        c += ei * acc
+        h = q[i] - qs[i]
+        c += hold_info[i] * h * h
+    return c
+
+
+@njit
+def nb_build(
+    joint_type: IntArray,
+    dof_start: IntArray,
+    dof_count: IntArray,
+    rot_mode: IntArray,
+    dof_kind: IntArray,
+    chain: IntArray,
+    chain_len: IntArray,
+    marker_segment: IntArray,
+    seg_R: FloatArray,
+    markers: FloatArray,
+    axis: FloatArray,
+    pivot: FloatArray,
+    observed: FloatArray,
+    used: BoolArray,
+    user_w: FloatArray,
+    w_local: FloatArray,
+    q: FloatArray,
+    qs: FloatArray,
+    free: BoolArray,
+    prior_info: FloatArray,
+    prior_mean: FloatArray,
+    hold_info: FloatArray,
+    H: FloatArray,
+    g: FloatArray,
+    H_data: FloatArray,
+) -> None:
+    """Normal equations at the current state into H (D, D), g (D,), and the data-only H_data."""
+    d = q.shape[0]
+    H[:] = 0.0
+    g[:] = 0.0
+    jm = np.empty((3, d))
+    wj = np.empty((3, d))
+    ww = np.empty((3, 3))
+    tmp = np.empty((3, 3))
+    for m in range(marker_segment.shape[0]):
+        if not used[m]:
+            continue
+        s = marker_segment[m]
+        u = user_w[m]
+        # ww = u · R W_local Rᵀ
+        for i in range(3):
+            for j in range(3):
+                tmp[i, j] = seg_R[s, i, 0] * w_local[m, 0, j] + seg_R[s, i, 1] * w_local[m, 1, j] + seg_R[s, i, 2] * w_local[m, 2, j]
+        for i in range(3):
+            for j in range(3):
+                ww[i, j] = u * (tmp[i, 0] * seg_R[s, j, 0] + tmp[i, 1] * seg_R[s, j, 1] + tmp[i, 2] * seg_R[s, j, 2])
+        x0 = markers[m, 0]
+        x1 = markers[m, 1]
+        x2 = markers[m, 2]
+        r0 = observed[m, 0] - x0
+        r1 = observed[m, 1] - x1
+        r2 = observed[m, 2] - x2
+        wr0 = ww[0, 0] * r0 + ww[0, 1] * r1 + ww[0, 2] * r2
+        wr1 = ww[1, 0] * r0 + ww[1, 1] * r1 + ww[1, 2] * r2
+        wr2 = ww[2, 0] * r0 + ww[2, 1] * r1 + ww[2, 2] * r2
+        n = chain_len[s]
+        for a in range(n):
+            k = chain[s, a]
+            if dof_kind[k] == KIND_TRANS:
+                c0 = axis[k, 0]
+                c1 = axis[k, 1]
+                c2 = axis[k, 2]
+            else:
+                p0 = x0 - pivot[k, 0]
+                p1 = x1 - pivot[k, 1]
+                p2 = x2 - pivot[k, 2]
+                c0 = axis[k, 1] * p2 - axis[k, 2] * p1
+                c1 = axis[k, 2] * p0 - axis[k, 0] * p2
+                c2 = axis[k, 0] * p1 - axis[k, 1] * p0
+            jm[0, a] = c0
+            jm[1, a] = c1
+            jm[2, a] = c2
+            wj[0, a] = ww[0, 0] * c0 + ww[0, 1] * c1 + ww[0, 2] * c2
+            wj[1, a] = ww[1, 0] * c0 + ww[1, 1] * c1 + ww[1, 2] * c2
+            wj[2, a] = ww[2, 0] * c0 + ww[2, 1] * c1 + ww[2, 2] * c2
+            g[k] += c0 * wr0 + c1 * wr1 + c2 * wr2
+        for a in range(n):
+            ka = chain[s, a]
+            for b in range(a + 1):
+                kb = chain[s, b]
+                H[ka, kb] += jm[0, a] * wj[0, b] + jm[1, a] * wj[1, b] + jm[2, a] * wj[2, b]
+    # chains are in increasing DOF order, so only the lower triangle was filled
+    for i in range(d):
+        for j in range(i):
+            H[j, i] = H[i, j]
+    for i in range(d):
+        for j in range(d):
+            H_data[i, j] = H[i, j]
+    # prior: per joint block, P = ∂q/∂δ (J_l⁻¹ on exp-map rotation blocks)
+    p = np.empty((6, 6))
+    lp = np.empty((6, 6))
+    jl = np.empty((3, 3))
+    ge = np.empty(6)
+    for s in range(joint_type.shape[0]):
+        nd = dof_count[s]
+        if nd == 0:
+            continue
+        d0 = dof_start[s]
+        for i in range(nd):
+            for j in range(nd):
+                p[i, j] = 1.0 if i == j else 0.0
+        if rot_mode[s] == 1:
+            nb_left_jacobian(q[d0], q[d0 + 1], q[d0 + 2], True, jl)
+            for i in range(3):
+                for j in range(3):
+                    p[i, j] = jl[i, j]
+        # lp = (Λ + diag h) P ; ge = Λ e + h (q − qs)
+        for i in range(nd):
+            acc = hold_info[d0 + i] * (q[d0 + i] - qs[d0 + i])
+            for j in range(nd):
+                acc += prior_info[d0 + i, d0 + j] * (q[d0 + j] - prior_mean[d0 + j])
+            ge[i] = acc
+            for j in range(nd):
+                acc2 = hold_info[d0 + i] * p[i, j]
+                for k in range(nd):
+                    acc2 += prior_info[d0 + i, d0 + k] * p[k, j]
+                lp[i, j] = acc2
+        for i in range(nd):
+            acc = 0.0
+            for k in range(nd):
+                acc += p[k, i] * ge[k]
+            g[d0 + i] -= acc
+            for j in range(nd):
+                acc2 = 0.0
+                for k in range(nd):
+                    acc2 += p[k, i] * lp[k, j]
+                H[d0 + i, d0 + j] += acc2
+
+
+@njit
+def nb_cholesky(a: FloatArray, lo: FloatArray, pivot_floor: FloatArray, clamp: bool) -> bool:
+    """Lower Cholesky factor of a (D, D) into lo. clamp: pivots below pivot_floor are raised to it
+    (for the determinacy test); otherwise a non-positive or non-finite pivot returns False."""
+    n = a.shape[0]
+    for j in range(n):
+        s = a[j, j]
+        for k in range(j):
+            s -= lo[j, k] * lo[j, k]
+        if clamp:
+            if not (s >= pivot_floor[j]):
+                s = pivot_floor[j]
+        elif not (s > 0.0) or not np.isfinite(s):
+            return False
+        ljj = np.sqrt(s)
+        lo[j, j] = ljj
+        for i in range(j + 1, n):
+            t = a[i, j]
+            for k in range(j):
+                t -= lo[i, k] * lo[j, k]
+            lo[i, j] = t / ljj
+        for i in range(j):
+            lo[i, j] = 0.0
+    return True
+
+
+@njit
+def nb_chol_solve(lo: FloatArray, b: FloatArray, x: FloatArray) -> None:
+    n = b.shape[0]
+    for i in range(n):
+        t = b[i]
+        for k in range(i):
+            t -= lo[i, k] * x[k]
+        x[i] = t / lo[i, i]
+    for i in range(n - 1, -1, -1):
+        t = x[i]
+        for k in range(i + 1, n):
+            t -= lo[k, i] * x[k]
+        x[i] = t / lo[i, i]
+
+
+@njit
+def nb_retract(dof_start: IntArray, rot_mode: IntArray, q: FloatArray, delta: FloatArray, out: FloatArray) -> None:
+    """out = q ⊕ δ: exp-map blocks log(exp(δ) exp(q)) via quaternions, the rest additive."""
+    for i in range(q.shape[0]):
+        out[i] = q[i] + delta[i]
+    for s in range(rot_mode.shape[0]):
+        if rot_mode[s] != 1:
+            continue
+        d0 = dof_start[s]
+        # quaternions (x, y, z, w) of δ and q
+        ax, ay, az, aw = _hel2quat(delta[d0], delta[d0 + 1], delta[d0 + 2])
+        bx, by, bz, bw = _hel2quat(q[d0], q[d0 + 1], q[d0 + 2])
+        cx = aw * bx + ax * bw + ay * bz - az * by
+        cy = aw * by - ax * bz + ay * bw + az * bx
+        cz = aw * bz + ax * by - ay * bx + az * bw
+        cw = aw * bw - ax * bx - ay * by - az * bz
+        hx, hy, hz = _quat2hel(cx, cy, cz, cw)
+        out[d0] = hx
+        out[d0 + 1] = hy
+        out[d0 + 2] = hz
+
+
+@njit
+def _hel2quat(vx: float, vy: float, vz: float) -> tuple[float, float, float, float]:
+    th = np.sqrt(vx * vx + vy * vy + vz * vz)
+    if th < _SMALL:
+        s = 0.5 - th * th / 48.0
+    else:
+        s = np.sin(0.5 * th) / th
+    w = np.cos(0.5 * th)
+    if w < 0.0:
+        return -vx * s, -vy * s, -vz * s, -w
+    return vx * s, vy * s, vz * s, w
+
+
+@njit
+def _quat2hel(x: float, y: float, z: float, w: float) -> tuple[float, float, float]:
+    nq = np.sqrt(x * x + y * y + z * z + w * w)
+    x /= nq
+    y /= nq
+    z /= nq
+    w /= nq
+    if w < 0.0:
+        x, y, z, w = -x, -y, -z, -w
+    n = np.sqrt(x * x + y * y + z * z)
+    if n < _SMALL:
+        f = 2.0 / w * (1.0 - (n * n) / (3.0 * w * w))
+    else:
+        f = 2.0 * np.arctan2(n, w) / n
+    return x * f, y * f, z * f
+
+
+@njit
+def nb_fit(
+    # skeleton
+    parent: IntArray,
+    joint_type: IntArray,
+    dof_start: IntArray,
+    dof_count: IntArray,
+    pre_R: FloatArray,
+    pre_t: FloatArray,
+    post_R: FloatArray,
+    post_t: FloatArray,
+    axes: FloatArray,
+    marker_segment: IntArray,
+    marker_local: FloatArray,
+    # tangent layout
+    dof_kind: IntArray,
+    rot_mode: IntArray,
+    chain: IntArray,
+    chain_len: IntArray,
+    # solver constants
+    w_local: FloatArray,
+    free: BoolArray,
+    lock_value: FloatArray,
+    q_default: FloatArray,
+    prior_info: FloatArray,
+    prior_mean: FloatArray,
+    hold_info: FloatArray,
+    damp_floor: FloatArray,
+    step_scale: FloatArray,
+    step_limit: FloatArray,
+    ridge: FloatArray,
+    det_var_max: FloatArray,
+    own_needed: IntArray,
+    # this frame
+    observed: FloatArray,
+    user_w: FloatArray,
+    q0: FloatArray,
+    max_iter: int,
+    tol: float,
+    max_abs: float,
+    # outputs
+    q: FloatArray,
+    seg_R: FloatArray,
+    seg_t: FloatArray,
+    loc_R: FloatArray,
+    loc_t: FloatArray,
+    markers: FloatArray,
+    resid: FloatArray,
+    used: BoolArray,
+    determined: BoolArray,
+    occluded: BoolArray,
+    stats: FloatArray,
+) -> None:
+    d = q0.shape[0]
+    n_seg = parent.shape[0]
+    n_mk = marker_segment.shape[0]
+    for i in range(d):
+        v = q0[i]
+        if not np.isfinite(v):
+            v = q_default[i]
+        if not free[i]:
+            v = lock_value[i]
+        q[i] = v
+    qs = q.copy()
+    n_used = 0
+    for m in range(n_mk):
+        ok = user_w[m] > 0.0 and np.isfinite(user_w[m])
+        for i in range(3):
+            v = observed[m, i]
+            if not (np.abs(v) <= max_abs):  # also false for NaN
+                ok = False
+        used[m] = ok
+        if ok:
+            n_used += 1
+    jnt_R = np.empty((n_seg, 3, 3))
+    jnt_t = np.empty((n_seg, 3))
+    c_seg_R = np.empty((n_seg, 3, 3))
+    c_seg_t = np.empty((n_seg, 3))
+    c_jnt_R = np.empty((n_seg, 3, 3))
+    c_jnt_t = np.empty((n_seg, 3))
+    c_markers = np.empty((n_mk, 3))
+    axis = np.zeros((d, 3))
+    pivot = np.zeros((d, 3))
+    H = np.empty((d, d))
+    g = np.empty(d)
+    H_data = np.empty((d, d))
+    a = np.empty((d, d))
+    lo = np.zeros((d, d))
+    rhs = np.empty(d)
+    delta = np.empty(d)
+    qn = np.empty(d)
+
+    nb_forward(parent, joint_type, dof_start, pre_R, pre_t, post_R, post_t, axes, marker_segment, marker_local,
+               q, seg_R, seg_t, jnt_R, jnt_t, markers)
+    cost = nb_cost(marker_segment, seg_R, markers, observed, used, user_w, w_local, q, qs, free,
+                   prior_info, prior_mean, hold_info)
+    nb_dof_axes(joint_type, dof_start, axes, rot_mode, q, jnt_R, jnt_t, axis, pivot)
+    nb_build(joint_type, dof_start, dof_count, rot_mode, dof_kind, chain, chain_len, marker_segment, seg_R,
+             markers, axis, pivot, observed, used, user_w, w_local, q, qs, free, prior_info, prior_mean,
+             hold_info, H, g, H_data)
+    lam = LAMBDA0
+    it = 0
+    converged = False
+    while it < max_iter:
+        it += 1
+        for i in range(d):
+            for j in range(d):
+                a[i, j] = H[i, j] if (free[i] and free[j]) else 0.0
+            if free[i]:
+                a[i, i] += lam * H[i, i] + damp_floor[i]
+                rhs[i] = g[i]
+            else:
+                a[i, i] = 1.0
+                rhs[i] = 0.0
+        ok = nb_cholesky(a, lo, ridge, False)
+        if ok:
+            nb_chol_solve(lo, rhs, delta)
+            for i in range(d):
+                if not np.isfinite(delta[i]):
+                    ok = False
+        if not ok:
+            lam *= LAMBDA_UP
+            if lam > LAMBDA_MAX:
+                break
+            continue
+        factor = 1.0
+        for i in range(d):
+            ad = np.abs(delta[i])
+            if ad * factor > step_limit[i]:
+                factor = step_limit[i] / ad
+        snorm = 0.0
+        for i in range(d):
+            delta[i] *= factor
+            v = np.abs(delta[i]) * step_scale[i]
+            if v > snorm:
+                snorm = v
+        nb_retract(dof_start, rot_mode, q, delta, qn)
+        for i in range(d):
+            if not free[i]:
+                qn[i] = lock_value[i]
+        nb_forward(parent, joint_type, dof_start, pre_R, pre_t, post_R, post_t, axes, marker_segment,
+                   marker_local, qn, c_seg_R, c_seg_t, c_jnt_R, c_jnt_t, c_markers)
+        cost_new = nb_cost(marker_segment, c_seg_R, c_markers, observed, used, user_w, w_local, qn, qs, free,
+                           prior_info, prior_mean, hold_info)
+        if np.isfinite(cost_new) and cost_new <= cost:
+            q[:] = qn
+            seg_R[:] = c_seg_R
+            seg_t[:] = c_seg_t
+            jnt_R[:] = c_jnt_R
+            jnt_t[:] = c_jnt_t
+            markers[:] = c_markers
+            cost = cost_new
+            lam = max(lam * LAMBDA_DOWN, LAMBDA_MIN)
+            if snorm < tol:
+                converged = True
+                break
+            if it < max_iter:
+                nb_dof_axes(joint_type, dof_start, axes, rot_mode, q, jnt_R, jnt_t, axis, pivot)
+                nb_build(joint_type, dof_start, dof_count, rot_mode, dof_kind, chain, chain_len, marker_segment,
+                         seg_R, markers, axis, pivot, observed, used, user_w, w_local, q, qs, free, prior_info,
+                         prior_mean, hold_info, H, g, H_data)
+        else:
+            if snorm < tol:
+                converged = True
+                break
+            lam *= LAMBDA_UP
+            if lam > LAMBDA_MAX:
+                break
+    # determinacy: marginal data-only variance per free DOF
+    for i in range(d):
+        for j in range(d):
+            a[i, j] = H_data[i, j] if (free[i] and free[j]) else 0.0
+        if free[i]:
+            a[i, i] += ridge[i]
+        else:
+            a[i, i] = 1.0
+    nb_cholesky(a, lo, ridge, True)
+    n_free = 0
+    n_det = 0
+    x = np.empty(d)
+    for i in range(d):
+        if not free[i]:
+            determined[i] = True
+            continue
+        # column i of L⁻¹: solve L x = e_i (x_j = 0 for j < i)
+        var = 0.0
+        for r in range(i, d):
+            t = 1.0 if r == i else 0.0
+            for k in range(i, r):
+                t -= lo[r, k] * x[k]
+            x[r] = t / lo[r, r]
+            var += x[r] * x[r]
+        determined[i] = var <= det_var_max[i]
+        n_free += 1
+        if determined[i]:
+            n_det += 1
+    own = np.zeros(n_seg, dtype=np.int64)
+    ss = 0.0
+    for m in range(n_mk):
+        if used[m]:
+            own[marker_segment[m]] += 1
+            r0 = observed[m, 0] - markers[m, 0]
+            r1 = observed[m, 1] - markers[m, 1]
+            r2 = observed[m, 2] - markers[m, 2]
+            e2 = r0 * r0 + r1 * r1 + r2 * r2
+            resid[m] = np.sqrt(e2)
+            ss += e2
+        else:
+            resid[m] = np.nan
+    for s in range(n_seg):
+        occ = own[s] < own_needed[s]
+        for k in range(dof_count[s]):
+            if not determined[dof_start[s] + k]:
+                occ = True
+        p = parent[s]
+        if p >= 0 and occluded[p]:
+            occ = True
+        occluded[s] = occ
+        # pose relative to the parent (roots: the world)
+        if p < 0:
+            for i in range(3):
+                loc_t[s, i] = seg_t[s, i]
+                for j in range(3):
+                    loc_R[s, i, j] = seg_R[s, i, j]
+        else:
+            for i in range(3):
+                loc_t[s, i] = (
+                    seg_R[p, 0, i] * (seg_t[s, 0] - seg_t[p, 0])
+                    + seg_R[p, 1, i] * (seg_t[s, 1] - seg_t[p, 1])
+                    + seg_R[p, 2, i] * (seg_t[s, 2] - seg_t[p, 2])
+                )
+                for j in range(3):
+                    loc_R[s, i, j] = seg_R[p, 0, i] * seg_R[s, 0, j] + seg_R[p, 1, i] * seg_R[s, 1, j] + seg_R[p, 2, i] * seg_R[s, 2, j]
+    stats[STAT_ITERATIONS] = it
+    stats[STAT_CONVERGED] = 1.0 if converged else 0.0
+    stats[STAT_COST] = cost
+    stats[STAT_N_USED] = n_used
+    stats[STAT_FRAC_DETERMINED] = (n_det / n_free if n_free > 0 else 1.0) if n_used > 0 else 0.0
+    stats[STAT_RMS] = np.sqrt(ss / n_used) if n_used > 0 else np.nan

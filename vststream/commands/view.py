@@ -361,7 +361,7 @@ class _Player:
                 if target > self.index:
                     await self.advance(ws, target)
                 if self.index >= self.n - 1:
-                    if self.loop:
+                    if self.loop and self.n > 1:
                         self.index = 0
                         self.reanchor()
                         self.show_pending = True

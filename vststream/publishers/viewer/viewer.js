@@ -640,6 +640,8 @@
         if (st.mode === "file") setupReplay(m.replay || {});
         st.sceneFrame = null;
         setText(ui.mode, st.mode === "file" ? "replay" : "live");
+        setStatus();
+        updateOverlay();
         break;
       case "dropped": if (Number.isFinite(m.count)) st.serverDropped += m.count; break;
       case "replay_state": onReplayState(m); break;

@@ -66,6 +66,9 @@ class SerialSource(Source):
         self._task: asyncio.Task[None] | None = None
         self.connected = False
         self.opened_path: str | None = None
+        #: Reopen attempts since the last loss, and the wait before the latest one (s, capped).
+        self.reopen_attempts = 0
+        self.backoff_s = 0.0
 
     @property
     def info(self) -> SourceInfo:
@@ -121,8 +124,11 @@ class SerialSource(Source):
                 self.backoff_max_s,
             )
             delay = BACKOFF_FIRST_S
+            self.reopen_attempts = 0
             while not self._closed:
+                self.backoff_s = delay
                 await asyncio.sleep(delay)
+                self.reopen_attempts += 1
                 try:
                     proto = await self._connect()
                 except Exception as err:

@@ -275,7 +275,7 @@ async def test_can_lost_duplicated_reordered_and_foreign_frames() -> None:
         frames[2][:4] + frames[2][2:4] + frames[2][4:] + frames[2][:1]
     )  # frame 102: duplicates, a late one
     frames[3] = frames[3][::-1]  # frame 103: out of order
-    mixed = frames[4][:4] + [frames[5][0]] + frames[4][4:]  # a piece of frame 105 inside frame 104
+    mixed = [*frames[4][:4], frames[5][0], *frames[4][4:]]  # a piece of frame 105 inside frame 104
     sequence = frames[0] + frames[1] + frames[2] + frames[3] + mixed + frames[5][1:]
     async with open_source(f"can://virtual/{channel}") as src:
         assert isinstance(src, CanSource)

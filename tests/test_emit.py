@@ -1,0 +1,81 @@
+"""The emitter: the slcan emulator against python-can's own slcan interface, recordings, truth files."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tests.test_sources_contract import emit
+from vststream.wire import can_frames, recording, vstm
+
+
+def test_slcan_emulator_answers_python_can() -> None:
+    import can
+    from slcan_emulator import SlcanEmulator  # type: ignore[import-not-found]
+
+    emu = SlcanEmulator.on_new_pty()
+    emu.start()
+    try:
+        bus = can.Bus(interface="slcan", channel=emu.device, bitrate=1_000_000, sleep_after_open=0)
+        try:
+            assert emu.wait_open(5.0)
+            assert bus.get_version(2.0) == (10, 13)
+            assert bus.get_serial_number(2.0) == "VST1"
+            aid, data = can_frames.encode_can([[1.0, 2.0, 3.0]], frame=9)[2]
+            emu.send(aid, data)
+            msg = None
+            deadline = time.monotonic() + 5.0
+            while msg is None and time.monotonic() < deadline:
+                msg = bus.recv(0.5)
+            assert msg is not None
+            assert msg.arbitration_id == aid and bytes(msg.data) == data and msg.is_extended_id
+            bus.send(can.Message(arbitration_id=0x10, data=b"\x01", is_extended_id=False))
+        finally:
+            bus.shutdown()
+        deadline = time.monotonic() + 5.0
+        while emu.is_open.is_set() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert not emu.is_open.is_set()
+        assert "S8" in emu.commands and "O" in emu.commands and emu.commands[-1] == "C"
+        assert any(c.startswith("t010") for c in emu.commands)
+        assert emu.reply("Q") == b"\x07"
+    finally:
+        emu.close()
+
+
+def test_record_with_truth_and_a_swapped_frame_source(tmp_path: Path) -> None:
+    take, truth = tmp_path / "take.vstm", tmp_path / "truth.jsonl"
+
+    def source(i: int) -> object:
+        return emit.EmitFrame(
+            points=np.full((3, 3), float(i)),
+            frame=1000 + i,
+            t_capture_us=5_000 + i,
+            ids=np.array([1, 2, 3]),
+            truth={"labels": ["A", "B", "C"]},
+        )
+
+    args = emit.build_parser().parse_args(
+        ["--record", str(take), "--frames", "25", "--fast", "--truth", str(truth)]
+    )
+    assert emit.run(args, source) == 0
+    msgs = list(recording.iter_recording(take))
+    assert len(msgs) == 25
+    d = vstm.decode(msgs[24])
+    assert (
+        isinstance(d, vstm.Decoded) and d.frame == 1024 and d.ids is not None and d.ids.tolist() == [1, 2, 3]
+    )
+    rows = [json.loads(line) for line in truth.read_text().splitlines()]
+    assert [r["frame"] for r in rows] == list(range(1000, 1025))
+    assert rows[3]["labels"] == ["A", "B", "C"] and rows[3]["points"] == [[3.0] * 3] * 3
+
+
+def test_synthetic_frames_are_deterministic_and_float32_exact() -> None:
+    a = emit.synthetic_frames(n_points=10, seed=3)(17)
+    b = emit.synthetic_frames(n_points=10, seed=3)(17)
+    np.testing.assert_array_equal(a.points, b.points)
+    np.testing.assert_array_equal(a.points, a.points.astype(np.float32).astype(np.float64))
+    assert not np.array_equal(a.points, emit.synthetic_frames(n_points=10, seed=4)(17).points)

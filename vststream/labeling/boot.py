@@ -1,0 +1,236 @@
+"""Boot from nothing: find a subject standing near a reference pose anywhere, any heading.
+
+1. Candidate body centres: mean-shift of the free points with a horizontal window as wide as
+   the reference marker cloud (one candidate per body-sized cluster, best-populated first).
+2. Heading hypotheses: ``n_headings`` turns about the vertical axis at every centre.
+3. For each hypothesis a gated ICP: assignment (``linear_sum_assignment`` with a missing option
+   per marker) → rigid fit (yaw only first, then full Kabsch) with a shrinking radius; its cost
+   is Σ min(d², r²) over all markers, so a hypothesis that explains more markers wins.
+4. The best hypothesis becomes the root pose of the reference joint state, then a few rounds of
+   assignment + full kinematic fit with shrinking gates pull the limbs in.
+5. Accepted when enough markers are labeled with a small residual; otherwise ``None``.
+
+The reference poses are the model's neutral state (``skel.zero_state()``) and, for a
+re-initialisation, the subject's last fitted pose (its root is replaced by each hypothesis).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from vststream.geometry.rotations import helical_to_matrix, matrix_to_helical
+from vststream.kinematics.forward import forward
+from vststream.kinematics.tree import JointType, Skeleton
+from vststream.labeling.assign import assign, kabsch
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
+
+
+class FitLike(Protocol):
+    @property
+    def q(self) -> FloatArray: ...
+    @property
+    def model_markers(self) -> FloatArray: ...
+    @property
+    def residuals(self) -> FloatArray: ...
+    @property
+    def rms_mm(self) -> float: ...
+
+
+class SolverLike(Protocol):
+    def fit(self, observed: Any, q0: Any = None, *, weights: Any = None, iterations: int | None = None) -> Any: ...
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class BootConfig:
+    n_headings: int = 12
+    n_centres: int = 4
+    #: ICP radii (mm), widest first.
+    icp_radii_mm: tuple[float, ...] = (300.0, 200.0, 120.0, 80.0, 50.0)
+    #: gates (mm) of the assign + fit refinement rounds.
+    refine_radii_mm: tuple[float, ...] = (80.0, 50.0, 30.0, 20.0, 12.0)
+    refine_iterations: int = 6
+    #: accept when at least this fraction of the markers (and ``min_markers``) is labeled...
+    accept_fraction: float = 0.5
+    min_markers: int = 4
+    #: ...with an RMS residual at most this (mm).
+    accept_rms_mm: float = 12.0
+    up_axis: int = 2
+    #: seed points tried for the mean-shift centres (bounded work on large clouds).
+    max_seeds: int = 24
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class BootResult:
+    labels: IntArray  # (M,) index into the points given, -1 unlabeled
+    fit: Any  # the solver's result at the accepted pose
+    cost: float
+    n_labeled: int
+
+
+def free_root(skel: Skeleton) -> int:
+    """Index of the first root segment with a Free joint, -1 if the subject cannot move freely."""
+    for s in range(skel.n_segments):
+        if int(skel.parent[s]) < 0 and int(skel.joint_type[s]) == JointType.FREE:
+            return s
+    return -1
+
+
+def move_root(skel: Skeleton, q_ref: FloatArray, rot: FloatArray, trans: FloatArray) -> FloatArray:
+    """The joint state that is ``q_ref`` moved rigidly by the world transform (rot, trans)."""
+    q = q_ref.copy()
+    r = free_root(skel)
+    if r < 0:
+        return q
+    d0 = int(skel.dof_start[r])
+    pre_r = skel.pre_R[r]
+    pre_t = skel.pre_t[r]
+    rj = helical_to_matrix(q_ref[d0 : d0 + 3])
+    tj = q_ref[d0 + 3 : d0 + 6]
+    new_r = pre_r.T @ rot @ pre_r @ rj
+    new_t = pre_r.T @ (rot @ (pre_r @ tj + pre_t) + trans - pre_t)
+    q[d0 : d0 + 3] = matrix_to_helical(new_r)
+    q[d0 + 3 : d0 + 6] = new_t
+    q[skel.dof_locked] = skel.dof_lock_value[skel.dof_locked]
+    return q
+
+
+def _rot_about(axis: int, theta: float) -> FloatArray:
+    v = np.zeros(3)
+    v[axis] = theta
+    out: FloatArray = helical_to_matrix(v)
+    return out
+
+
+def body_centres(points: FloatArray, radius_mm: float, cfg: BootConfig) -> list[FloatArray]:
+    """Mean-shift centres of body-sized clusters, most-populated first (at most ``n_centres``)."""
+    k = points.shape[0]
+    if k == 0:
+        return []
+    hz = [a for a in range(3) if a != cfg.up_axis]
+    flat = points[:, hz]
+    seeds_idx = np.unique(np.linspace(0, k - 1, min(k, cfg.max_seeds)).astype(np.int64))
+    centres: list[tuple[int, FloatArray]] = []
+    r2 = radius_mm * radius_mm
+    for i in seeds_idx:
+        c = flat[i].copy()
+        members = np.zeros(k, dtype=bool)
+        for _ in range(4):
+            d2 = np.sum((flat - c) ** 2, axis=1)
+            members = d2 < r2
+            if not members.any():
+                break
+            c = flat[members].mean(axis=0)
+        if not members.any():
+            continue
+        centre3 = points[members].mean(axis=0)
+        if any(float(np.sum((cc[hz] - centre3[hz]) ** 2)) < (0.25 * radius_mm) ** 2 for _, cc in centres):
+            continue
+        centres.append((int(members.sum()), centre3))
+    centres.sort(key=lambda t: -t[0])
+    return [c for _, c in centres[: cfg.n_centres]]
+
+
+def _icp(
+    ref: FloatArray, points: FloatArray, rot: FloatArray, trans: FloatArray, cfg: BootConfig
+) -> tuple[float, FloatArray, FloatArray]:
+    m = ref.shape[0]
+    for k, radius in enumerate(cfg.icp_radii_mm):
+        x = ref @ rot.T + trans
+        a = assign(x, np.full(m, radius / 4.0), points, gate=16.0, ratio=0.0)
+        ok = a.col >= 0
+        if int(ok.sum()) < 3:
+            return float("inf"), rot, trans
+        d_rot, d_t = kabsch(x[ok], points[a.col[ok]], yaw_only=k < 2, up_axis=cfg.up_axis)
+        rot = d_rot @ rot
+        trans = d_rot @ trans + d_t
+    radius = cfg.icp_radii_mm[-1]
+    x = ref @ rot.T + trans
+    a = assign(x, np.full(m, radius / 4.0), points, gate=16.0, ratio=0.0)
+    d2 = np.where(a.col >= 0, np.sum((x - points[np.maximum(a.col, 0)]) ** 2, axis=1), np.inf)
+    cost = float(np.sum(np.minimum(d2, radius * radius)))
+    return cost, rot, trans
+
+
+def boot(
+    skel: Skeleton,
+    solver: SolverLike,
+    points: FloatArray,
+    *,
+    cfg: BootConfig | None = None,
+    references: Sequence[FloatArray] = (),
+) -> BootResult | None:
+    """Try to find the subject among ``points`` (K, 3); see the module docstring."""
+    cfg = cfg or BootConfig()
+    m = skel.n_markers
+    k = points.shape[0]
+    need = max(cfg.min_markers, int(np.ceil(cfg.accept_fraction * m)))
+    if k < need or m == 0:
+        return None
+    refs = [skel.zero_state(), *references]
+    hz = [a for a in range(3) if a != cfg.up_axis]
+    best: tuple[float, FloatArray, FloatArray, FloatArray] | None = None
+    for q_ref in refs:
+        q_home = q_ref.copy()
+        r = free_root(skel)
+        if r >= 0:
+            # put the reference at the world origin, heading 0 (its own root rotation kept only for tilt)
+            d0 = int(skel.dof_start[r])
+            q_home[d0 + 3 : d0 + 6] = skel.zero_state()[d0 + 3 : d0 + 6]
+            if len(refs) > 1 and q_ref is not refs[0]:
+                q_home[d0 : d0 + 3] = skel.zero_state()[d0 : d0 + 3]
+        ref = forward(skel, q_home).markers[0]
+        c0 = ref.mean(axis=0)
+        radius = float(np.sqrt(np.max(np.sum((ref[:, hz] - c0[hz]) ** 2, axis=1)))) + 100.0
+        if r < 0:
+            cost, rot, trans = _icp(ref, points, np.eye(3), np.zeros(3), cfg)
+            if best is None or cost < best[0]:
+                best = (cost, rot, trans, q_home)
+            continue
+        for centre in body_centres(points, radius, cfg):
+            for h in range(cfg.n_headings):
+                rot0 = _rot_about(cfg.up_axis, 2.0 * np.pi * h / cfg.n_headings)
+                trans0 = centre - rot0 @ c0
+                cost, rot, trans = _icp(ref, points, rot0, trans0, cfg)
+                if best is None or cost < best[0]:
+                    best = (cost, rot, trans, q_home)
+    if best is None or not np.isfinite(best[0]):
+        return None
+    cost, rot, trans, q_home = best
+    q = move_root(skel, q_home, rot, trans)
+    x = forward(skel, q).markers[0]
+    labels = np.full(m, -1, dtype=np.int64)
+    fit: Any = None
+    for radius in cfg.refine_radii_mm:
+        a = assign(x, np.full(m, radius / 4.0), points, gate=16.0, ratio=0.0)
+        labels = a.col
+        ok = labels >= 0
+        if int(ok.sum()) < 3:
+            return None
+        obs = np.full((m, 3), np.nan)
+        obs[ok] = points[labels[ok]]
+        fit = solver.fit(obs, q, iterations=cfg.refine_iterations)
+        q = np.asarray(fit.q, dtype=np.float64)
+        x = np.asarray(fit.model_markers, dtype=np.float64)
+    # final labels at the tightest gate, residual check
+    radius = cfg.refine_radii_mm[-1]
+    a = assign(x, np.full(m, radius / 4.0), points, gate=16.0, ratio=0.0)
+    labels = a.col
+    ok = labels >= 0
+    n_lab = int(ok.sum())
+    if n_lab < need:
+        return None
+    obs = np.full((m, 3), np.nan)
+    obs[ok] = points[labels[ok]]
+    fit = solver.fit(obs, q, iterations=cfg.refine_iterations)
+    rms = float(fit.rms_mm)
+    if not np.isfinite(rms) or rms > cfg.accept_rms_mm:
+        return None
+    return BootResult(labels=labels, fit=fit, cost=cost, n_labeled=n_lab)

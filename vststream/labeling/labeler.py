@@ -1,0 +1,576 @@
+"""The per-frame labeler for one or more subjects, around the kinematic fit.
+
+Per frame, for the subjects being tracked (all of them together, so that each point is claimed
+by at most one subject):
+
+1. **Predict** every marker from the skeleton (damped constant velocity of the fitted pose,
+   ``predict.py``); the gate sigma grows while a marker is unseen.
+2. **Round 1**: a wide gated assignment (χ²₃ 99.9 % on the Mahalanobis distance, a missing option
+   per marker, a ghost option per point); only unambiguous pairings feed the first fit.
+3. **Fit** (``Solver.fit``, warm start = the predicted joint state).
+4. **Round 2**: a tight gate around the fitted model markers (sigma from each marker's own
+   residual history), the same joint assignment; markers that were unseen for a while are
+   **re-acquired** with a gate that widens with the time unseen, but only when unambiguous and
+   rigidly consistent with the labeled markers of their segment.
+5. **Fit** again; **residual-based rejection** (a labeled point far from its model marker is
+   dropped and the fit redone) and **loss detection** (a segment whose residuals blow up loses
+   its labels and is searched for with wide gates: a counted loss event; its return is a
+   counted re-acquisition).
+6. **Re-initialisation**: a subject with too few labeled markers for ``reinit_after_s`` goes
+   back to booting (``boot.py``) from the free points, with its last pose as an extra hypothesis.
+
+Points that come with ids (``MarkerFrame.ids`` named by ``MarkerFrame.labels``) skip the
+assignment but are gated against the prediction and the fit like any label: a wrong id is
+caught, counted (``wrong_ids``) and the point goes back to the pool to be labeled normally.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from vststream.kinematics.tree import Skeleton
+from vststream.labeling.assign import CHI2_3_999, assign
+from vststream.labeling.boot import BootConfig, SolverLike, boot, free_root
+from vststream.labeling.predict import Predictor, prediction_sigma
+from vststream.labeling.reacquire import search_segment
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
+
+#: Points with a coordinate beyond this (mm) are never labeled (absurd input).
+MAX_ABS_MM = 1.0e6
+#: Subject states.
+BOOTING = 0
+TRACKING = 1
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class LabelerConfig:
+    """Tuning of the labeler; distances in mm, times in seconds (converted with the rate)."""
+
+    rate_hz: float = 240.0
+    #: marker noise floor (sigma, mm); a marker's own COVARIANCE raises it.
+    sigma_meas_mm: float = 1.0
+    #: round 1: prediction sigma at 240 Hz (scaled by 240 / rate), its growth per unseen frame, cap.
+    sigma_pred_mm: float = 6.0
+    sigma_growth_mm: float = 3.0
+    sigma_cap_mm: float = 40.0
+    gate_chi2: float = CHI2_3_999
+    ambiguity_ratio: float = 4.0
+    #: round 2: sigma floor and factor on a marker's residual RMS history.
+    sigma_tight_mm: float = 3.0
+    resid_factor: float = 2.5
+    #: round 2 widening for markers unseen for a while (re-acquisition), per unseen frame, cap.
+    reacq_growth_mm: float = 2.0
+    reacq_cap_mm: float = 30.0
+    #: a marker unseen this many frames is re-acquired only unambiguously and rigidly consistent.
+    reacq_after_frames: int = 3
+    #: rigidity tolerance (mm) for a re-acquired marker against labeled markers of its segment.
+    rigid_tol_mm: float = 12.0
+    #: a labeled point whose residual exceeds max(reject_sigma × sigma, reject_floor_mm) is dropped.
+    reject_sigma: float = 4.0
+    reject_floor_mm: float = 8.0
+    #: a segment whose median residual exceeds this (mm) is declared lost (labels dropped).
+    seg_lost_mm: float = 25.0
+    #: re-initialise a subject with fewer than this fraction of markers labeled for this long.
+    reinit_fraction: float = 0.25
+    reinit_after_s: float = 0.25
+    #: retry interval of a failed boot (s).
+    boot_retry_s: float = 0.02
+    #: fit iterations per round.
+    iterations_round1: int = 2
+    iterations_round2: int = 2
+    alpha: float = 0.7
+    boot: BootConfig = field(default_factory=BootConfig)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SubjectResult:
+    """The labeling of one subject in one frame.
+
+    labels: (M,) index into the frame's points for each template marker, -1 unlabeled.
+    fit: the solver's result (``q``, ``seg2world_R``, ...) or None before the first boot.
+    tracking: the subject is tracked (False while booting: its pose is the last one).
+    """
+
+    labels: IntArray
+    fit: Any
+    tracking: bool
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class LabelResult:
+    subjects: tuple[SubjectResult, ...]
+    claimed: BoolArray  # (N,) a subject took the point
+    label_ns: int
+    solve_ns: int
+
+
+@dataclass(slots=True)
+class _Track:
+    name: str
+    skel: Skeleton
+    solver: SolverLike
+    predictor: Predictor
+    base_sigma: FloatArray  # (M,) marker noise sigma (mm)
+    seg_markers: list[IntArray]
+    status: int = BOOTING
+    miss: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    resid_ms: FloatArray = field(default_factory=lambda: np.zeros(0))  # running mean square residual
+    seg_lost: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    fit: Any = None
+    bad_frames: int = 0
+    next_boot_frame: int = -(10**9)
+    booted_once: bool = False
+    seg_mask: BoolArray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))  # (S, M)
+    has_markers: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (S,)
+    searchable: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (S,) non-Free with markers
+
+
+def _base_sigma(skel: Skeleton, floor: float) -> FloatArray:
+    tr = np.trace(skel.marker_covariance, axis1=1, axis2=2) / 3.0
+    tr = np.where(np.isfinite(tr) & (tr > 0), tr, 1.0)
+    # Vicon COVARIANCE entries are often normalised (1 = default); treat them as mm² over the floor.
+    out: FloatArray = np.maximum(np.sqrt(tr), floor)
+    return out
+
+
+class Labeler:
+    """Labels and fits one or more subjects per frame (see the module docstring)."""
+
+    def __init__(
+        self,
+        subjects: Sequence[tuple[str, Skeleton]],
+        solver_factory: Callable[[Skeleton], SolverLike],
+        config: LabelerConfig | None = None,
+    ) -> None:
+        self.config = config or LabelerConfig()
+        self._solver_factory = solver_factory
+        self.tracks: list[_Track] = [self._make_track(n, s) for n, s in subjects]
+        self.stats: dict[str, int] = {
+            "frames": 0,
+            "boots": 0,
+            "boot_attempts": 0,
+            "lost_events": 0,
+            "reacquisitions": 0,
+            "reinits": 0,
+            "wrong_ids": 0,
+            "rejected": 0,
+            "absurd_points": 0,
+            "segment_searches_found": 0,
+        }
+        self._frame_index = 0
+        self._last_frame: int | None = None
+
+    # -- subjects -------------------------------------------------------------------------
+    def _make_track(self, name: str, skel: Skeleton) -> _Track:
+        seg_markers = [np.flatnonzero(skel.marker_segment == s).astype(np.int64) for s in range(skel.n_segments)]
+        m = skel.n_markers
+        seg_mask = skel.marker_segment[None, :] == np.arange(skel.n_segments)[:, None]
+        return _Track(
+            name=name,
+            skel=skel,
+            solver=self._solver_factory(skel),
+            predictor=Predictor(skel, alpha=self.config.alpha),
+            base_sigma=_base_sigma(skel, self.config.sigma_meas_mm),
+            seg_markers=seg_markers,
+            miss=np.full(m, 10**6, dtype=np.int64),
+            resid_ms=np.full(m, self.config.sigma_tight_mm**2),
+            seg_lost=np.zeros(skel.n_segments, dtype=bool),
+            seg_mask=seg_mask,
+            has_markers=seg_mask.any(axis=1),
+            searchable=seg_mask.any(axis=1) & (skel.joint_type != 6),
+        )
+
+    def replace_subject(self, name: str, skel: Skeleton) -> None:
+        """Swap a subject's model (calibration); it boots again on the new model."""
+        for i, t in enumerate(self.tracks):
+            if t.name == name:
+                self.tracks[i] = self._make_track(name, skel)
+                return
+        raise KeyError(f"no subject named {name!r}")
+
+    # -- one frame ------------------------------------------------------------------------
+    def _gap(self, frame: int | None) -> int:
+        if frame is None or self._last_frame is None:
+            return 1
+        g = int(frame) - int(self._last_frame)
+        return g if 1 <= g <= 8 else 1
+
+    def step(
+        self,
+        points: FloatArray,
+        *,
+        frame: int | None = None,
+        forced: Sequence[IntArray | None] | None = None,
+    ) -> LabelResult:
+        """Label one frame. points: (N, 3) mm; forced: per subject (M,) point index from ids, -1 none."""
+        t0 = time.perf_counter_ns()
+        solve_ns = 0
+        cfg = self.config
+        n = points.shape[0]
+        gap = self._gap(frame)
+        self._last_frame = frame
+        self._frame_index += 1
+        self.stats["frames"] += 1
+        valid: BoolArray = np.asarray((np.abs(points) < MAX_ABS_MM).all(axis=1), dtype=bool).reshape(n)
+        n_bad = int(n - valid.sum())
+        if n_bad:
+            self.stats["absurd_points"] += n_bad
+        claimed: BoolArray = ~valid
+        rate_scale = 240.0 / max(cfg.rate_hz, 1.0)
+        labels: list[IntArray] = [np.full(t.skel.n_markers, -1, dtype=np.int64) for t in self.tracks]
+        forced_l: list[IntArray | None] = list(forced) if forced is not None else [None] * len(self.tracks)
+
+        tracked = [i for i, t in enumerate(self.tracks) if t.status == TRACKING]
+        # ---- prediction
+        preds: dict[int, tuple[FloatArray, FloatArray]] = {}
+        for i in tracked:
+            p = self.tracks[i].predictor.predict(gap)
+            preds[i] = (p.q, p.markers)
+        # ---- forced (id) pairs: gate against the prediction
+        for i in tracked:
+            f = forced_l[i]
+            if f is None:
+                continue
+            t = self.tracks[i]
+            ok = (f >= 0) & (f < n)
+            ok[ok] &= valid[f[ok]] & ~claimed[f[ok]]
+            idx = np.flatnonzero(ok)
+            if idx.size:
+                sig = prediction_sigma(
+                    t.base_sigma[idx], np.minimum(t.miss[idx], 10**4) * gap,
+                    sigma_pred_mm=cfg.sigma_pred_mm * rate_scale * 2.0,
+                    growth_mm=cfg.sigma_growth_mm * rate_scale, cap_mm=cfg.sigma_cap_mm * 2.0,
+                )
+                d2 = np.sum((points[f[idx]] - preds[i][1][idx]) ** 2, axis=1) / sig**2
+                good = d2 < cfg.gate_chi2
+                self.stats["wrong_ids"] += int((~good).sum())
+                take = idx[good]
+                labels[i][take] = f[take]
+                claimed[f[take]] = True
+        # ---- round 1: wide, joint over the tracked subjects
+        rows_s: list[int] = []
+        rows_m: list[IntArray] = []
+        for i in tracked:
+            free_m = np.flatnonzero(labels[i] < 0)
+            rows_s.append(i)
+            rows_m.append(free_m)
+        amb1: dict[int, BoolArray] = {i: np.zeros(self.tracks[i].skel.n_markers, dtype=bool) for i in tracked}
+        if tracked and n:
+            pred_rows = np.concatenate([preds[i][1][m] for i, m in zip(rows_s, rows_m, strict=True)])
+            sig_rows = np.concatenate(
+                [
+                    prediction_sigma(
+                        self.tracks[i].base_sigma[m], np.minimum(self.tracks[i].miss[m], 10**4) * gap,
+                        sigma_pred_mm=cfg.sigma_pred_mm * rate_scale * gap,
+                        growth_mm=cfg.sigma_growth_mm * rate_scale, cap_mm=cfg.sigma_cap_mm,
+                    )
+                    for i, m in zip(rows_s, rows_m, strict=True)
+                ]
+            )
+            a = assign(pred_rows, sig_rows, points, gate=cfg.gate_chi2, ratio=cfg.ambiguity_ratio, available=~claimed)
+            o = 0
+            for i, m in zip(rows_s, rows_m, strict=True):
+                labels[i][m] = a.col[o : o + m.size]
+                amb1[i][m] = a.ambiguous[o : o + m.size]
+                o += m.size
+        # ---- fit 1
+        fits1: dict[int, Any] = {}
+        for i in tracked:
+            t = self.tracks[i]
+            use = (labels[i] >= 0) & ~amb1[i]
+            obs = np.full((t.skel.n_markers, 3), np.nan)
+            obs[use] = points[labels[i][use]]
+            ts = time.perf_counter_ns()
+            fits1[i] = t.solver.fit(obs, preds[i][0], iterations=cfg.iterations_round1)
+            solve_ns += time.perf_counter_ns() - ts
+        # ---- round 2: tight around the fit, widened for long-unseen markers (re-acquisition)
+        claimed2: BoolArray = claimed.copy()  # ids that passed the first gate stay claimed; round-1 labels are redone
+        for i in tracked:
+            f = forced_l[i]
+            if f is None:
+                continue
+            t = self.tracks[i]
+            lab = labels[i]
+            fm = np.flatnonzero((f >= 0) & (lab == f) & (lab >= 0))
+            if fm.size:
+                x = np.asarray(fits1[i].model_markers)[fm]
+                sig = self._tight_sigma(t, fm)
+                d2 = np.sum((points[lab[fm]] - x) ** 2, axis=1) / (2.0 * sig) ** 2
+                bad = fm[d2 >= cfg.gate_chi2]
+                if bad.size:
+                    self.stats["wrong_ids"] += int(bad.size)
+                    claimed2[lab[bad]] = False
+                    lab[bad] = -1
+        keep_forced: dict[int, BoolArray] = {}
+        rows_s = []
+        rows_m = []
+        for i in tracked:
+            f = forced_l[i]
+            lab = labels[i]
+            kf = (lab >= 0) & (f is not None) & (lab == (f if f is not None else -2))
+            keep_forced[i] = kf
+            lab[~kf] = -1
+            rows_s.append(i)
+            rows_m.append(np.flatnonzero(~kf))
+        if tracked and n:
+            pred_rows = np.concatenate(
+                [np.asarray(fits1[i].model_markers)[m] for i, m in zip(rows_s, rows_m, strict=True)]
+            )
+            sig_rows = np.concatenate(
+                [self._round2_sigma(self.tracks[i], m) for i, m in zip(rows_s, rows_m, strict=True)]
+            )
+            a = assign(pred_rows, sig_rows, points, gate=cfg.gate_chi2, ratio=cfg.ambiguity_ratio, available=~claimed2)
+            o = 0
+            for i, m in zip(rows_s, rows_m, strict=True):
+                col = a.col[o : o + m.size].copy()
+                amb = a.ambiguous[o : o + m.size]
+                t = self.tracks[i]
+                # re-acquisitions: only unambiguous and rigidly consistent
+                reacq = (col >= 0) & (t.miss[m] >= cfg.reacq_after_frames)
+                if reacq.any():
+                    col[reacq & amb] = -1
+                    labels[i][m] = col
+                    self._rigid_check(t, labels[i], points, m[reacq & ~amb])
+                else:
+                    labels[i][m] = col
+                o += m.size
+        # ---- segment re-acquisition: lost segments searched about their joint centres
+        if tracked and n:
+            taken = claimed2.copy()
+            for i in tracked:
+                lab = labels[i]
+                taken[lab[lab >= 0]] = True
+            for i in tracked:
+                self._search_lost_segments(self.tracks[i], labels[i], fits1[i], points, taken)
+        # ---- fit 2 + rejection + segment loss
+        fits2: dict[int, Any] = {}
+        for i in tracked:
+            t = self.tracks[i]
+            lab = labels[i]
+            ts = time.perf_counter_ns()
+            fit = self._fit_labels(t, lab, points, np.asarray(fits1[i].q), cfg.iterations_round2)
+            solve_ns += time.perf_counter_ns() - ts
+            res = np.asarray(fit.residuals, dtype=np.float64)
+            lm = lab >= 0
+            sig = self._tight_sigma(t, np.arange(t.skel.n_markers))
+            limit = np.maximum(cfg.reject_sigma * sig, cfg.reject_floor_mm)
+            bad = lm & np.isfinite(res) & (res > limit)
+            refit = False
+            if bad.any():
+                # segments whose residuals blew up: lost (labels dropped, wide search next frames)
+                for s in np.unique(t.skel.marker_segment[bad]):
+                    sm = t.seg_markers[int(s)]
+                    sl = sm[lab[sm] >= 0]
+                    if sl.size and float(np.median(res[sl])) > cfg.seg_lost_mm:
+                        lab[sm] = -1
+                        t.miss[sm] = np.maximum(t.miss[sm], cfg.reacq_after_frames + 10)
+                        if not t.seg_lost[int(s)]:
+                            t.seg_lost[int(s)] = True
+                            self.stats["lost_events"] += 1
+                rej = bad & (lab >= 0)
+                self.stats["rejected"] += int(rej.sum())
+                lab[rej] = -1
+                refit = True
+            if refit:
+                ts = time.perf_counter_ns()
+                fit = self._fit_labels(t, lab, points, np.asarray(fit.q), cfg.iterations_round2)
+                solve_ns += time.perf_counter_ns() - ts
+            fits2[i] = fit
+        # ---- state update, claims, subject health
+        for i in tracked:
+            t = self.tracks[i]
+            lab = labels[i]
+            fit = fits2[i]
+            lm = lab >= 0
+            claimed[lab[lm]] = True
+            self._update_state(t, lab, fit, gap)
+            frac = float(lm.mean()) if lm.size else 0.0
+            if frac < cfg.reinit_fraction:
+                t.bad_frames += 1
+            else:
+                t.bad_frames = 0
+            if t.bad_frames > cfg.reinit_after_s * cfg.rate_hz:
+                t.status = BOOTING
+                t.bad_frames = 0
+                self.stats["reinits"] += 1
+        # ---- boot / re-initialise the others from the free points
+        for i, t in enumerate(self.tracks):
+            if t.status == TRACKING:
+                continue
+            blab, _, ns = self._try_boot(t, points, claimed, valid, forced_l[i])
+            solve_ns += ns
+            if blab is not None:
+                labels[i] = blab
+                claimed[blab[blab >= 0]] = True
+        results = tuple(
+            SubjectResult(labels=labels[i], fit=t.fit, tracking=t.status == TRACKING) for i, t in enumerate(self.tracks)
+        )
+        total = time.perf_counter_ns() - t0
+        return LabelResult(subjects=results, claimed=claimed & valid, label_ns=max(total - solve_ns, 0), solve_ns=solve_ns)
+
+    # -- helpers --------------------------------------------------------------------------
+    def _tight_sigma(self, t: _Track, m: IntArray) -> FloatArray:
+        cfg = self.config
+        s: FloatArray = np.maximum(
+            np.maximum(cfg.sigma_tight_mm, t.base_sigma[m]), cfg.resid_factor * np.sqrt(t.resid_ms[m])
+        )
+        return np.minimum(s, 4.0 * cfg.sigma_tight_mm + t.base_sigma[m])
+
+    def _round2_sigma(self, t: _Track, m: IntArray) -> FloatArray:
+        cfg = self.config
+        base = self._tight_sigma(t, m)
+        extra = np.minimum(cfg.reacq_growth_mm * np.minimum(t.miss[m], 10**4).astype(np.float64), cfg.reacq_cap_mm)
+        out: FloatArray = np.sqrt(base * base + extra * extra)
+        return out
+
+    def _rigid_check(self, t: _Track, lab: IntArray, points: FloatArray, new: IntArray) -> None:
+        """Drop re-acquired labels that break their segment's rigid distances."""
+        cfg = self.config
+        loc = t.skel.marker_local
+        for mk in new:
+            s = int(t.skel.marker_segment[mk])
+            others = [int(o) for o in t.seg_markers[s] if o != mk and lab[o] >= 0]
+            if not others:
+                continue
+            p = points[lab[mk]]
+            errs = [
+                abs(float(np.linalg.norm(p - points[lab[o]])) - float(np.linalg.norm(loc[mk] - loc[o])))
+                for o in others
+            ]
+            if float(np.median(errs)) > cfg.rigid_tol_mm:
+                lab[mk] = -1
+
+    def _search_lost_segments(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray, taken: BoolArray) -> None:
+        cfg = self.config
+        skel = t.skel
+        labeled_seg = np.bincount(skel.marker_segment[lab >= 0], minlength=skel.n_segments)
+        min_miss = np.where(t.seg_mask, t.miss[None, :], 10**9).min(axis=1)
+        cand = np.flatnonzero(t.searchable & (labeled_seg == 0) & (min_miss >= cfg.reacq_after_frames))
+        if cand.size == 0 or taken.all():
+            return
+        seg_R = np.asarray(fit.seg2world_R, dtype=np.float64)
+        seg_t = np.asarray(fit.seg2world_t, dtype=np.float64)
+        model = np.asarray(fit.model_markers, dtype=np.float64)
+        for s in cand:
+            sm = t.seg_markers[int(s)]
+            p = int(skel.parent[s])
+            centre = skel.pre_t[s].copy() if p < 0 else seg_t[p] + seg_R[p] @ skel.pre_t[s]
+            found = search_segment(centre, model[sm], points, ~taken, tol_mm=cfg.rigid_tol_mm)
+            if found is None:
+                continue
+            ok = found >= 0
+            lab[sm[ok]] = found[ok]
+            taken[found[ok]] = True
+            self.stats["segment_searches_found"] += 1
+
+    def _fit_labels(self, t: _Track, lab: IntArray, points: FloatArray, q0: FloatArray, iterations: int) -> Any:
+        obs = np.full((t.skel.n_markers, 3), np.nan)
+        lm = lab >= 0
+        obs[lm] = points[lab[lm]]
+        return t.solver.fit(obs, q0, iterations=iterations)
+
+    def _update_state(self, t: _Track, lab: IntArray, fit: Any, gap: int) -> None:
+        lm = lab >= 0
+        # re-acquisition of lost segments (unseen for reacq_after_frames, or dropped on residuals)
+        seen = np.bincount(t.skel.marker_segment[lm], minlength=t.skel.n_segments) > 0
+        back = t.seg_lost & seen
+        if back.any():
+            self.stats["reacquisitions"] += int(back.sum())
+            t.seg_lost &= ~back
+        min_miss = np.where(t.seg_mask, t.miss[None, :], 10**9).min(axis=1)
+        t.seg_lost |= t.has_markers & ~seen & (min_miss + gap >= self.config.reacq_after_frames)
+        res = np.asarray(fit.residuals, dtype=np.float64)
+        upd = lm & np.isfinite(res)
+        t.resid_ms[upd] = 0.95 * t.resid_ms[upd] + 0.05 * np.minimum(res[upd] ** 2, 400.0)
+        t.miss[lm] = 0
+        t.miss[~lm] += gap
+        q = np.asarray(fit.q, dtype=np.float64)
+        x = np.asarray(fit.model_markers, dtype=np.float64)
+        if np.isfinite(q).all() and np.isfinite(x).all():
+            t.predictor.update(q, x, gap=gap)
+            t.fit = fit
+
+    def _try_boot(
+        self, t: _Track, points: FloatArray, claimed: BoolArray, valid: BoolArray, forced: IntArray | None
+    ) -> tuple[IntArray | None, Any, int]:
+        cfg = self.config
+        m = t.skel.n_markers
+        n = points.shape[0]
+        # ids: a direct boot from the given labels (rigid root, then fit; residual gate)
+        if forced is not None:
+            f = forced.copy()
+            ok = (f >= 0) & (f < n)
+            ok[ok] &= valid[f[ok]] & ~claimed[f[ok]]
+            f[~ok] = -1
+            if int(ok.sum()) >= max(cfg.boot.min_markers, 3):
+                ts = time.perf_counter_ns()
+                lab, fit = self._boot_from_ids(t, points, f)
+                ns = time.perf_counter_ns() - ts
+                if lab is not None:
+                    return lab, fit, ns
+        if self._frame_index < t.next_boot_frame:
+            return None, None, 0
+        avail = np.flatnonzero(~claimed & valid)
+        if avail.size < max(cfg.boot.min_markers, int(np.ceil(cfg.boot.accept_fraction * m))):
+            t.next_boot_frame = self._frame_index + max(1, int(cfg.boot_retry_s * cfg.rate_hz))
+            return None, None, 0
+        self.stats["boot_attempts"] += 1
+        ts = time.perf_counter_ns()
+        refs = [np.asarray(t.fit.q, dtype=np.float64)] if t.fit is not None else []
+        try:
+            res = boot(t.skel, t.solver, points[avail], cfg=cfg.boot, references=refs)
+        except (ValueError, np.linalg.LinAlgError, FloatingPointError):
+            res = None
+        ns = time.perf_counter_ns() - ts
+        if res is None:
+            t.next_boot_frame = self._frame_index + max(1, int(cfg.boot_retry_s * cfg.rate_hz))
+            return None, None, ns
+        lab = np.where(res.labels >= 0, avail[np.maximum(res.labels, 0)], -1).astype(np.int64)
+        self._start_tracking(t, lab, res.fit)
+        return lab, res.fit, ns
+
+    def _boot_from_ids(self, t: _Track, points: FloatArray, f: IntArray) -> tuple[IntArray | None, Any]:
+        from vststream.kinematics.forward import forward
+        from vststream.labeling.assign import kabsch
+        from vststream.labeling.boot import move_root
+
+        skel = t.skel
+        q_ref = skel.zero_state() if t.fit is None else np.asarray(t.fit.q, dtype=np.float64)
+        ok = f >= 0
+        q = q_ref
+        if free_root(skel) >= 0:
+            x_ref = forward(skel, q_ref).markers[0]
+            rot, tr = kabsch(x_ref[ok], points[f[ok]])
+            q = move_root(skel, q_ref, rot, tr)
+        lab = f.copy()
+        fit = self._fit_labels(t, lab, points, q, 10)
+        res = np.asarray(fit.residuals, dtype=np.float64)
+        bad = (lab >= 0) & np.isfinite(res) & (res > max(self.config.reject_floor_mm * 3.0, 25.0))
+        if bad.any():
+            self.stats["wrong_ids"] += int(bad.sum())
+            lab[bad] = -1
+            fit = self._fit_labels(t, lab, points, np.asarray(fit.q), 10)
+        if not np.isfinite(float(fit.rms_mm)) or float(fit.rms_mm) > self.config.boot.accept_rms_mm * 2:
+            return None, None
+        self._start_tracking(t, lab, fit)
+        return lab, fit
+
+    def _start_tracking(self, t: _Track, lab: IntArray, fit: Any) -> None:
+        t.status = TRACKING
+        t.bad_frames = 0
+        t.fit = fit
+        lm = lab >= 0
+        t.miss[:] = np.where(lm, 0, 10**6)
+        t.seg_lost[:] = False
+        t.predictor.reset(np.asarray(fit.q, dtype=np.float64), np.asarray(fit.model_markers, dtype=np.float64))
+        self.stats["boots"] += 1
+        t.booted_once = True

@@ -38,6 +38,8 @@ log = logging.getLogger(__name__)
 FORCED_EXIT_STATUS = 1
 #: Most time given to the in-flight frames on shutdown (s).
 DRAIN_TIMEOUT_S = 0.3
+#: GIL switch interval with a processing thread (Python's default is 5 ms, longer than a frame).
+GIL_SWITCH_INTERVAL_S = 0.0005
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -207,6 +209,7 @@ class Daemon:
             sources=slots, routes=routes, publishers=self.publishers, metrics=self.metrics, raw_taps=taps,
             merge_window_us=int(self.cfg.get("pipeline", "merge_window_us")),
             restart_sources=bool(self.cfg.get("pipeline", "restart_sources")),
+            processing=str(self.cfg.get("pipeline", "processing")),
         )
 
     # -- running ---------------------------------------------------------------------------
@@ -225,6 +228,9 @@ class Daemon:
 
     async def _run(self) -> int:
         subjects = load_subjects(self.cfg.get("", "models"))
+        if self.cfg.get("pipeline", "processing") == "thread":
+            # the solver thread holds the GIL in its Python parts: hand it back to the loop often
+            sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         self._build_publishers(subjects)
         pipeline = self._build_pipeline(subjects)
         self.pipeline = pipeline
@@ -248,6 +254,7 @@ class Daemon:
         finally:
             if self.pipeline is not None:
                 await pipeline.close_sources()
+                pipeline.shutdown_executors()
             for p in reversed(opened):
                 try:
                     await p.aclose()

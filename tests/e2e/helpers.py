@@ -68,8 +68,10 @@ class EchoProcessor:
     def process(self, frame: MarkerFrame) -> PoseFrame:
         self.seen.append(frame)
         pf = pose_frame(self.skel, frame.frame, t_receive_us=frame.t_receive_us)
-        pf.latency_us.clear()
-        return pf
+        return PoseFrame(
+            frame=pf.frame, t_capture_us=frame.t_capture_us, t_receive_us=frame.t_receive_us, subjects=pf.subjects,
+            unlabeled=pf.unlabeled, latency_us={}, source_id=frame.source_id,
+        )
 
     def topology(self) -> list[SubjectTopology]:
         return [topology(self.skel)]

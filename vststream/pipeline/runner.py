@@ -18,6 +18,7 @@ import contextlib
 import logging
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -139,7 +140,16 @@ class Pipeline:
         raw_taps: Sequence[Callable[[MarkerFrame], None]] = (),
         merge_window_us: int = DEFAULT_MERGE_WINDOW_US,
         restart_sources: bool = True,
+        processing: str = "thread",
     ) -> None:
+        if processing not in ("thread", "inline"):
+            raise ValueError(f"processing must be 'thread' or 'inline', got {processing!r}")
+        self.processing = processing
+        #: One worker thread per route: the loop keeps reading sockets and sending frames while a
+        #: frame is labeled and solved, so the newest input is what gets processed next.
+        self._executors = [
+            ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"process{i}") for i in range(len(routes))
+        ] if processing == "thread" else []
         self.slots = list(sources)
         self.routes = list(routes)
         self.publishers = list(publishers)
@@ -285,6 +295,7 @@ class Pipeline:
     async def _process(self, r_i: int) -> None:
         ch = self._channels[r_i]
         proc = self.routes[r_i].processor
+        loop = asyncio.get_running_loop()
         stop = asyncio.ensure_future(self._stopping.wait())
         try:
             while True:
@@ -301,20 +312,35 @@ class Pipeline:
                         frame = getter.result()
                     except ChannelClosed:
                         return
-                self._process_one(proc, frame)
+                t_start = now_us()
+                if self._executors:
+                    fut = loop.run_in_executor(self._executors[r_i], proc.process, frame)
+                    try:
+                        pose = await fut
+                    except Exception:
+                        self._process_failed(frame)
+                        continue
+                else:
+                    try:
+                        pose = proc.process(frame)
+                    except Exception:
+                        self._process_failed(frame)
+                        continue
+                self._processed(frame, pose, t_start)
                 # let the publishers' relay tasks and the sockets run between two frames
                 await asyncio.sleep(0)
         finally:
             stop.cancel()
 
-    def _process_one(self, proc: Processor, frame: MarkerFrame) -> None:
-        t_start = now_us()
-        try:
-            pose = proc.process(frame)
-        except Exception:
-            self.metrics.inc("vststream_process_errors_total")
-            log.exception("processor failed on frame %d from %s (frame dropped)", frame.frame, frame.source_id)
-            return
+    def shutdown_executors(self) -> None:
+        for ex in self._executors:
+            ex.shutdown(wait=False, cancel_futures=True)
+
+    def _process_failed(self, frame: MarkerFrame) -> None:
+        self.metrics.inc("vststream_process_errors_total")
+        log.exception("processor failed on frame %d from %s (frame dropped)", frame.frame, frame.source_id)
+
+    def _processed(self, frame: MarkerFrame, pose: PoseFrame, t_start: int) -> None:
         self.metrics.inc("vststream_frames_processed_total")
         t_done = now_us()
         lat = pose.latency_us

@@ -1,0 +1,153 @@
+"""The pipeline runner: stamping, latest-wins drops, merging of sources, restart of an ended source."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import numpy as np
+
+from tests.e2e.helpers import EchoProcessor, demo_skeleton
+from vststream.frames import MarkerFrame, PoseFrame, now_us
+from vststream.metrics import Registry
+from vststream.pipeline.runner import Pipeline, Route, SourceSlot
+from vststream.publishers.base import Publisher
+from vststream.sources.base import Source, SourceInfo, SourceUrl
+
+SKEL = demo_skeleton()
+
+
+class ListSource(Source):
+    """Yields the given frames (stamped with the receive time when read), then ends."""
+
+    def __init__(self, frames: list[MarkerFrame], gap_s: float = 0.0) -> None:
+        super().__init__(SourceUrl.parse("list://test"))
+        self.frames = list(frames)
+        self.gap_s = gap_s
+
+    @property
+    def info(self) -> SourceInfo:
+        return SourceInfo(url="list://test", kind="list")
+
+    async def open(self) -> None:
+        pass
+
+    async def read(self) -> MarkerFrame | None:
+        if not self.frames:
+            return None
+        if self.gap_s:
+            await asyncio.sleep(self.gap_s)
+        f = self.frames.pop(0)
+        return MarkerFrame.create(f.points, frame=f.frame, t_capture_us=f.t_capture_us, source_id=f.source_id)
+
+    async def close(self) -> None:
+        pass
+
+
+class Collect(Publisher):
+    def __init__(self) -> None:
+        super().__init__()
+        self.frames: list[PoseFrame] = []
+
+    async def open(self) -> None:
+        pass
+
+    def publish(self, frame: PoseFrame) -> None:
+        self.frames.append(frame)
+
+    async def close(self) -> None:
+        pass
+
+
+class SlowEcho(EchoProcessor):
+    def process(self, frame: MarkerFrame) -> PoseFrame:
+        time.sleep(0.01)
+        return super().process(frame)
+
+
+def _frames(n: int, src: str = "a", t0: int = 1_000_000) -> list[MarkerFrame]:
+    return [
+        MarkerFrame.create(np.full((3, 3), float(i)), frame=i, t_capture_us=t0 + i * 4000, source_id=src)
+        for i in range(n)
+    ]
+
+
+async def _run(pipe: Pipeline, until: float) -> None:
+    await pipe.open_sources()
+    async with asyncio.TaskGroup() as tg:
+        tasks = pipe.start(tg)
+        await asyncio.sleep(until)
+        pipe.stop_sources()
+        await asyncio.wait(tasks, timeout=2)
+    await pipe.close_sources()
+    pipe.shutdown_executors()
+
+
+async def test_every_frame_stamped_in_order() -> None:
+    out = Collect()
+    proc = EchoProcessor(SKEL)
+    src = ListSource(_frames(50), gap_s=0.002)
+    reg = Registry()
+    pipe = Pipeline(
+        sources=[SourceSlot(url="list://a", factory=lambda: src)], routes=[Route(sources=(0,), processor=proc)],
+        publishers=[out], metrics=reg, restart_sources=False,
+    )
+    await _run(pipe, 1.0)
+    got = [f.frame for f in out.frames]
+    assert got == sorted(got) and got[-1] == 49
+    assert len(got) + reg.get("vststream_dropped_total", stage="process") == 50
+    for f in out.frames:
+        assert set(f.latency_us) >= {"ingest", "solve", "publish", "total"}
+        assert f.latency_us["total"] >= f.latency_us["publish"]
+    assert all(f.t_capture_us == 1_000_000 + f.frame * 4000 for f in out.frames)
+    assert reg.get("vststream_frames_out_total") == len(got)
+    assert "vststream_stage_latency_us_bucket" in reg.render()
+
+
+async def test_slow_processor_gets_the_latest_frame_and_drops_are_counted() -> None:
+    out = Collect()
+    src = ListSource(_frames(200), gap_s=0.001)
+    reg = Registry()
+    pipe = Pipeline(
+        sources=[SourceSlot(url="list://a", factory=lambda: src)], routes=[Route(sources=(0,), processor=SlowEcho(SKEL))],
+        publishers=[out], metrics=reg, restart_sources=False,
+    )
+    await _run(pipe, 2.0)
+    got = [f.frame for f in out.frames]
+    dropped = reg.get("vststream_dropped_total", stage="process")
+    assert dropped > 0 and len(got) + dropped == 200
+    assert got == sorted(got) and got[-1] == 199
+
+
+async def test_two_sources_merged_by_capture_time() -> None:
+    out = Collect()
+    proc = EchoProcessor(SKEL)
+    a, b = ListSource(_frames(20, "a"), gap_s=0.005), ListSource(_frames(20, "b"), gap_s=0.005)
+    pipe = Pipeline(
+        sources=[SourceSlot(url="list://a", factory=lambda: a), SourceSlot(url="list://b", factory=lambda: b)],
+        routes=[Route(sources=(0, 1), processor=proc)], publishers=[out], metrics=Registry(), restart_sources=False,
+    )
+    await _run(pipe, 1.0)
+    merged = [f for f in proc.seen if f.n == 6]
+    assert len(merged) >= 18
+    assert all(f.source_id == "a+b" for f in merged)
+
+
+async def test_ended_source_is_reopened() -> None:
+    out = Collect()
+    made: list[ListSource] = []
+
+    def factory() -> Source:
+        s = ListSource(_frames(5, t0=now_us()), gap_s=0.002)
+        made.append(s)
+        return s
+
+    reg = Registry()
+    pipe = Pipeline(
+        sources=[SourceSlot(url="list://a", factory=factory)], routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))],
+        publishers=[out], metrics=reg, restart_sources=True,
+    )
+    await _run(pipe, 1.2)
+    assert len(made) >= 3 and reg.get("vststream_source_restarts_total", source="list://a") >= 2
+    openings = {f.t_capture_us - f.frame * 4000 for f in out.frames}
+    assert len(openings) >= 2  # frames kept flowing after the source was reopened

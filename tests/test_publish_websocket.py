@@ -1,0 +1,214 @@
+"""The WebSocket publisher in-process on 127.0.0.1 port 0, read by real websockets clients."""
+
+from __future__ import annotations
+
+import asyncio
+import http.client
+
+import orjson
+import pytest
+from websockets.asyncio.client import connect
+from websockets.exceptions import ConnectionClosed, InvalidStatus
+
+from tests.e2e.helpers import demo_skeleton, pose_frame, topology
+from vststream.daemon import marker_positions_of
+from vststream.metrics import Registry
+from vststream.publishers.websocket import WebSocketPublisher, WebSocketSettings
+from vststream.wire import pose_binary
+
+SKEL = demo_skeleton()
+
+
+async def _publisher(**kw: object) -> WebSocketPublisher:
+    health = kw.pop("health", None)
+    pub = WebSocketPublisher(
+        WebSocketSettings(host="127.0.0.1", port=0, **kw),  # type: ignore[arg-type]
+        metrics=Registry(),
+        health=health,  # type: ignore[arg-type]
+        marker_positions={SKEL.name: marker_positions_of(SKEL)},
+    )
+    await pub.open()
+    pub.set_topology([topology(SKEL)])
+    return pub
+
+
+async def _wait_clients(pub: WebSocketPublisher, n: int) -> None:
+    for _ in range(200):
+        if pub.client_count == n:
+            return
+        await asyncio.sleep(0.01)
+    raise AssertionError(f"expected {n} clients, have {pub.client_count}")
+
+
+async def _recv(ws: object) -> dict[str, object]:
+    msg = await asyncio.wait_for(ws.recv(), 5)  # type: ignore[attr-defined]
+    return orjson.loads(msg)  # type: ignore[no-any-return]
+
+
+async def test_hello_then_frames_and_subscribe() -> None:
+    pub = await _publisher()
+    try:
+        async with connect(pub.url, compression=None) as ws:
+            hello = await _recv(ws)
+            assert hello["type"] == "hello" and hello["version"] == 1
+            subj = hello["subjects"][0]  # type: ignore[index]
+            assert subj["name"] == "Demo"
+            assert [s["name"] for s in subj["segments"]] == list(SKEL.segment_names)
+            assert subj["segments"][0]["parent"] is None
+            assert len(subj["markers"]) == SKEL.n_markers and len(subj["sticks"]) == len(SKEL.sticks)
+            mp = subj["marker_positions"][SKEL.marker_names[0]]
+            assert mp["segment"] == SKEL.segment_names[int(SKEL.marker_segment[0])]
+            await _wait_clients(pub, 1)
+            pub.publish(pose_frame(SKEL, 1))
+            f = await _recv(ws)
+            assert f["type"] == "frame" and f["frame"] == 1 and "unlabeled" in f
+            await ws.send('{"type":"subscribe","fields":["segments"],"format":"binary"}')
+            await asyncio.sleep(0.1)
+            pub.publish(pose_frame(SKEL, 2))
+            data = await asyncio.wait_for(ws.recv(), 5)
+            assert isinstance(data, bytes)
+            bf = pose_binary.decode_frame(data)
+            assert bf.frame == 2 and bf.subjects[0].markers is None and bf.subjects[0].p is not None
+            await ws.send('{"type":"subscribe","rate":{"divisor":3}}')
+            await asyncio.sleep(0.1)
+            got = []
+            for i in range(3, 12):
+                pub.publish(pose_frame(SKEL, i))
+                await asyncio.sleep(0.02)
+            while True:
+                try:
+                    got.append(await asyncio.wait_for(ws.recv(), 0.3))
+                except TimeoutError:
+                    break
+            frames = [orjson.loads(g)["frame"] for g in got]
+            assert frames == [3, 6, 9]
+    finally:
+        await pub.aclose()
+
+
+async def test_garbage_gets_errors_and_connection_stays() -> None:
+    pub = await _publisher(max_message_bytes=1024)
+    try:
+        async with connect(pub.url, compression=None) as ws, connect(pub.url, compression=None) as other:
+            await _recv(ws)
+            await _recv(other)
+            for bad in ["not json", "{}", '{"type":"subscribe","rate":"never"}', "[1]"]:
+                await ws.send(bad)
+                err = await _recv(ws)
+                assert err["type"] == "error" and err["message"]
+            await ws.send(b"\x00\x01binary")
+            assert (await _recv(ws))["type"] == "error"
+            await _wait_clients(pub, 2)
+            pub.publish(pose_frame(SKEL, 5))
+            assert (await _recv(ws))["frame"] == 5
+            assert (await _recv(other))["frame"] == 5
+            # oversized: this client is closed with 1009, the other keeps receiving
+            await ws.send("x" * 5000)
+            with pytest.raises(ConnectionClosed) as info:
+                for _ in range(10):
+                    await asyncio.wait_for(ws.recv(), 5)
+            assert info.value.rcvd is not None and info.value.rcvd.code == 1009
+            pub.publish(pose_frame(SKEL, 6))
+            assert (await _recv(other))["frame"] == 6
+    finally:
+        await pub.aclose()
+
+
+async def test_token_and_origin() -> None:
+    pub = await _publisher(token="s3cret", allowed_origins=("http://ok.example",))
+    try:
+        with pytest.raises(InvalidStatus) as info:
+            async with connect(pub.url, compression=None):
+                pass
+        assert info.value.response.status_code == 401
+        with pytest.raises(InvalidStatus) as info:
+            async with connect(pub.url + "/?token=wrong", compression=None):
+                pass
+        assert info.value.response.status_code == 401
+        async with connect(pub.url + "/?token=s3cret", compression=None) as ws:
+            assert (await _recv(ws))["type"] == "hello"
+        async with connect(pub.url, compression=None, additional_headers={"Authorization": "Bearer s3cret"}) as ws:
+            assert (await _recv(ws))["type"] == "hello"
+        with pytest.raises(InvalidStatus) as info:
+            async with connect(pub.url, compression=None, origin="http://evil.example",  # type: ignore[arg-type]
+                               additional_headers={"Authorization": "Bearer s3cret"}):
+                pass
+        assert info.value.response.status_code == 403
+    finally:
+        await pub.aclose()
+
+
+def _get(port: int, path: str) -> tuple[int, str]:
+    c = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+    c.request("GET", path)
+    r = c.getresponse()
+    body = r.read().decode()
+    c.close()
+    return r.status, body
+
+
+async def test_http_side() -> None:
+    state = {"ok": True}
+    pub = await _publisher(health=lambda: (state["ok"], "ok" if state["ok"] else "silent"))
+    try:
+        status, body = await asyncio.to_thread(_get, pub.port, "/healthz")
+        assert status == 200
+        state["ok"] = False
+        status, body = await asyncio.to_thread(_get, pub.port, "/healthz")
+        assert status == 503 and "silent" in body
+        status, body = await asyncio.to_thread(_get, pub.port, "/metrics")
+        assert status == 200 and "# TYPE vststream_ws_clients gauge" in body
+        status, _ = await asyncio.to_thread(_get, pub.port, "/no/such/thing.txt")
+        assert status == 404
+    finally:
+        await pub.aclose()
+
+
+async def test_stalled_client_is_aborted_and_others_continue() -> None:
+    pub = await _publisher(stall_timeout_s=0.5, write_limit=16 * 1024)
+    try:
+        async with connect(pub.url, compression=None, max_queue=1, close_timeout=0.5) as slow, connect(pub.url, compression=None) as fast:
+            await _recv(slow)
+            await _recv(fast)
+            await _wait_clients(pub, 2)
+            # stop reading "slow": its kernel buffers fill, then its relay's send blocks
+            slow.transport.pause_reading()
+            fast_frames: list[int] = []
+
+            async def read_fast() -> None:
+                async for m in fast:
+                    msg = orjson.loads(m)
+                    if msg["type"] == "frame":
+                        fast_frames.append(msg["frame"])
+
+            reader = asyncio.create_task(read_fast())
+            n = 0
+            for i in range(3000):
+                pub.publish(pose_frame(SKEL, i))
+                await asyncio.sleep(0.001)
+                n = i
+                if pub.client_count == 1:
+                    break
+            assert pub.client_count == 1, "the stalled client was not aborted"
+            assert pub.metrics.get("vststream_ws_stalled_total") == 1
+            pub.publish(pose_frame(SKEL, n + 1))
+            for _ in range(500):
+                if fast_frames and fast_frames[-1] == n + 1:
+                    break
+                await asyncio.sleep(0.01)
+            reader.cancel()
+            assert fast_frames[-1] == n + 1
+            assert fast_frames == sorted(fast_frames)
+    finally:
+        await pub.aclose()
+
+
+async def test_close_sends_going_away() -> None:
+    pub = await _publisher()
+    async with connect(pub.url, compression=None) as ws:
+        await _recv(ws)
+        await _wait_clients(pub, 1)
+        await pub.aclose()
+        with pytest.raises(ConnectionClosed) as info:
+            await asyncio.wait_for(ws.recv(), 5)
+        assert info.value.rcvd is not None and info.value.rcvd.code == 1001

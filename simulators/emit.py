@@ -9,7 +9,8 @@
     python simulators/emit.py --transport can --interface virtual --channel ch0
     python simulators/emit.py --record take.vstm --frames 2000
 
-Frames come from ``vststream.sim`` (``--scenario walk`` etc.) or, with ``--scenario synthetic``,
+Frames come from ``vststream.sim`` (``--model`` a .vst/.vsk or the bundled demo, ``--scenario``
+neutral|walk|rom|kicks|boot|two) or, with ``--scenario synthetic``,
 from a small deterministic point cloud (``synthetic_frames``) that tests recompute to check what
 arrived. ``--fast`` sends as fast as the transport takes (capture times still 1/rate apart).
 """
@@ -85,37 +86,33 @@ def synthetic_frames(
 
 
 def sim_frames(args: argparse.Namespace, start_us: int) -> FrameSource:
-    """Frames from ``vststream.sim`` (the simulator package)."""
+    """Frames from ``vststream.sim``: ``--model`` (a .vst/.vsk, default the bundled demo), ``--scenario``,
+    ``--noise``, ``--occlusion``, ``--ghosts``, ``--seed``; ``--truth`` gets ``sim.truth_record`` per frame."""
+    from vststream import kinematics, template
+    from vststream.errors import VstStreamError
+    from vststream.sim import SimConfig, Simulator, truth_record
+
     try:
-        from vststream import sim as vsim
-    except ImportError as exc:  # pragma: no cover - depends on the simulator package
-        raise SystemExit(
-            f"emit.py: vststream.sim is not available ({exc}); use --scenario synthetic"
-        ) from exc
-    Simulator = getattr(vsim, "Simulator", None)
-    SimConfig = getattr(vsim, "SimConfig", None)
-    if Simulator is None or SimConfig is None:
-        raise SystemExit("emit.py: vststream.sim has no Simulator/SimConfig yet; use --scenario synthetic")
-    load = getattr(vsim, "load_model", None) or getattr(vsim, "load_skeletons", None)
-    if load is None:
-        raise SystemExit("emit.py: vststream.sim offers no model loader; use --scenario synthetic")
-    skeletons = load(args.model) if args.model else load(None)
-    cfg = SimConfig(
-        scenario=args.scenario,
-        rate_hz=args.rate,
-        noise_mm=args.noise,
-        occlusion=args.occlusion,
-        ghosts=args.ghosts,
-        seed=args.seed,
-    )
-    simulator = Simulator(skeletons, cfg)
+        model = template.load_demo() if args.model in (None, "demo") else template.load(args.model)
+        skel = kinematics.compile(model)
+        cfg = SimConfig(
+            scenario=args.scenario,
+            rate_hz=args.rate,
+            noise_mm=args.noise,
+            occlusion=args.occlusion,
+            ghosts=args.ghosts,
+            seed=args.seed,
+            t0_us=start_us,
+        )
+    except VstStreamError as exc:
+        raise SystemExit(f"emit.py: {exc}") from exc
+    simulator = Simulator(skel, cfg)
 
     def make(i: int) -> EmitFrame:
-        out = simulator.frame(i)
-        pts = np.asarray(getattr(out, "points", out[0] if isinstance(out, tuple) else out), dtype=np.float64)
-        truth = getattr(out, "truth", out[1] if isinstance(out, tuple) and len(out) > 1 else {})
-        t_us = start_us + round(i * 1e6 / args.rate)
-        return EmitFrame(points=pts, frame=i, t_capture_us=t_us, truth=_jsonable(truth))
+        f = simulator.frame(i)
+        ids = f.to_marker_frame(with_ids=True).ids if args.ids else None
+        truth = truth_record(f) if args.truth else {}
+        return EmitFrame(points=f.points, frame=f.frame, t_capture_us=f.t_capture_us, ids=ids, truth=truth)
 
     return make
 

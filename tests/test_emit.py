@@ -79,3 +79,49 @@ def test_synthetic_frames_are_deterministic_and_float32_exact() -> None:
     np.testing.assert_array_equal(a.points, b.points)
     np.testing.assert_array_equal(a.points, a.points.astype(np.float32).astype(np.float64))
     assert not np.array_equal(a.points, emit.synthetic_frames(n_points=10, seed=4)(17).points)
+
+
+def test_emitter_records_what_the_simulator_makes(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    from tests.test_sources_contract import EMIT
+    from vststream import kinematics, template
+    from vststream.sim import SimConfig, Simulator
+
+    take, truth = tmp_path / "walk.vstm", tmp_path / "truth.jsonl"
+    cmd = [
+        sys.executable,
+        str(EMIT),
+        "--record",
+        str(take),
+        "--scenario",
+        "walk",
+        "--frames",
+        "30",
+        "--fast",
+        "--occlusion",
+        "0.1",
+        "--ghosts",
+        "3",
+        "--seed",
+        "4",
+        "--start-us",
+        "1000",
+        "--truth",
+        str(truth),
+    ]
+    subprocess.run(cmd, check=True, timeout=120, capture_output=True)
+    sim = Simulator(
+        kinematics.compile(template.load_demo()),
+        SimConfig(scenario="walk", rate_hz=240.0, noise_mm=1.0, occlusion=0.1, ghosts=3, seed=4, t0_us=1000),
+    )
+    msgs = list(recording.iter_recording(take))
+    rows = [json.loads(line) for line in truth.read_text().splitlines()]
+    assert len(msgs) == len(rows) == 30
+    for i in (0, 17, 29):
+        d = vstm.decode(msgs[i])
+        f = sim.frame(i)
+        assert isinstance(d, vstm.Decoded) and d.frame == f.frame and d.t_capture_us == f.t_capture_us
+        np.testing.assert_array_equal(d.points, f.points.astype(np.float32).astype(np.float64))
+        assert rows[i]["labels"] == f.labels() and rows[i]["n_ghosts"] == f.n_ghosts

@@ -8,14 +8,15 @@ Python. ``vststream.solving.reference`` is the same algorithm in numpy; the test
 Algorithm (both backends):
 
 - cost(q) = Σ_m u_m r_mᵀ W_m r_m + eᵀ Λ e + Σ_i h_i (q_i − q0_i)², r_m = observed − model,
-  W_m = R_s W_local,m R_sᵀ, e = q − MEAN, Λ = prior information, h = optional hold information.
+  W_m = R_s W_local,m R_sᵀ, e = q − MEAN, Λ = prior information, h = hold information, applied
+  only to the DOFs the seen markers do not determine (so it never biases a seen segment).
 - step: (H + λ diag(H) + floor) δ = g with H = Jᵀ W J + Pᵀ (Λ + diag h) P,
   g = Jᵀ W r − Pᵀ (Λ e + h ∘ (q − q0)), P = ∂q/∂δ; locked DOFs are removed (identity rows).
 - the step is scaled so no entry exceeds ``step_limit``; a step that does not lower the cost is
   rejected (λ × 10) and the state is kept, so the cost never rises; accepted steps lower λ.
 - converged when the largest scaled step entry (radians, or mm / length scale) < tolerance.
-- determinacy: marginal data-only variance of every free DOF, diag((H_data + ridge)⁻¹), against
-  ``det_var_max``; a segment is occluded when one of its free DOFs is not determined, its
+- determinacy, at the warm start: the marginal variance of every free DOF for unit marker noise,
+  diag((Σ JᵀJ + ridge)⁻¹) over the used markers, against ``det_var_max``; a segment is occluded when one of its free DOFs is not determined, its
   parent is occluded, or fewer of its own markers than ``min_own`` are seen.
 """
 
@@ -122,12 +123,16 @@ def nb_build(
     hold_info: FloatArray,
     H: FloatArray,
     g: FloatArray,
-    H_data: FloatArray,
+    H_geo: FloatArray,
+    want_geo: bool,
 ) -> None:
-    """Normal equations at the current state into H (D, D), g (D,), and the data-only H_data."""
+    """Normal equations at the current state into H (D, D), g (D,); with want_geo also the
+    unweighted data-only H_geo = Σ Jᵀ J over the used markers (for the determinacy test)."""
     d = q.shape[0]
     H[:] = 0.0
     g[:] = 0.0
+    if want_geo:
+        H_geo[:] = 0.0
     jm = np.empty((3, d))
     wj = np.empty((3, d))
     ww = np.empty((3, 3))
@@ -179,13 +184,14 @@ def nb_build(
             for b in range(a + 1):
                 kb = chain[s, b]
                 H[ka, kb] += jm[0, a] * wj[0, b] + jm[1, a] * wj[1, b] + jm[2, a] * wj[2, b]
+                if want_geo:
+                    H_geo[ka, kb] += jm[0, a] * jm[0, b] + jm[1, a] * jm[1, b] + jm[2, a] * jm[2, b]
     # chains are in increasing DOF order, so only the lower triangle was filled
     for i in range(d):
         for j in range(i):
             H[j, i] = H[i, j]
-    for i in range(d):
-        for j in range(d):
-            H_data[i, j] = H[i, j]
+            if want_geo:
+                H_geo[j, i] = H_geo[i, j]
     # prior: per joint block, P = ∂q/∂δ (J_l⁻¹ on exp-map rotation blocks)
     p = np.empty((6, 6))
     lp = np.empty((6, 6))
@@ -225,6 +231,29 @@ def nb_build(
                 for k in range(nd):
                     acc2 += p[k, i] * lp[k, j]
                 H[d0 + i, d0 + j] += acc2
+
+
+@njit
+def nb_add_hold(dof_start: IntArray, dof_count: IntArray, rot_mode: IntArray, q: FloatArray, hold: FloatArray,
+                H: FloatArray) -> None:
+    """H += Pᵀ diag(hold) P at q (the hold's gradient is zero at the warm start)."""
+    jl = np.empty((3, 3))
+    for s in range(dof_start.shape[0]):
+        d0 = dof_start[s]
+        nd = dof_count[s]
+        if rot_mode[s] == 1:
+            nb_left_jacobian(q[d0], q[d0 + 1], q[d0 + 2], True, jl)
+            for i in range(3):
+                for j in range(3):
+                    acc = 0.0
+                    for k in range(3):
+                        acc += jl[k, i] * hold[d0 + k] * jl[k, j]
+                    H[d0 + i, d0 + j] += acc
+            for i in range(3, nd):
+                H[d0 + i, d0 + i] += hold[d0 + i]
+        else:
+            for i in range(nd):
+                H[d0 + i, d0 + i] += hold[d0 + i]
 
 
 @njit
@@ -405,7 +434,7 @@ def nb_fit(
     pivot = np.zeros((d, 3))
     H = np.empty((d, d))
     g = np.empty(d)
-    H_data = np.empty((d, d))
+    H_geo = np.empty((d, d))
     a = np.empty((d, d))
     lo = np.zeros((d, d))
     rhs = np.empty(d)
@@ -414,12 +443,44 @@ def nb_fit(
 
     nb_forward(parent, joint_type, dof_start, pre_R, pre_t, post_R, post_t, axes, marker_segment, marker_local,
                q, seg_R, seg_t, jnt_R, jnt_t, markers)
-    cost = nb_cost(marker_segment, seg_R, markers, observed, used, user_w, w_local, q, qs, free,
-                   prior_info, prior_mean, hold_info)
+    hold = np.zeros(d)
     nb_dof_axes(joint_type, dof_start, axes, rot_mode, q, jnt_R, jnt_t, axis, pivot)
     nb_build(joint_type, dof_start, dof_count, rot_mode, dof_kind, chain, chain_len, marker_segment, seg_R,
              markers, axis, pivot, observed, used, user_w, w_local, q, qs, free, prior_info, prior_mean,
-             hold_info, H, g, H_data)
+             hold, H, g, H_geo, True)
+    # determinacy at the warm start: marginal variance of every free DOF for unit marker noise
+    for i in range(d):
+        for j in range(d):
+            a[i, j] = H_geo[i, j] if (free[i] and free[j]) else 0.0
+        if free[i]:
+            a[i, i] += ridge[i]
+        else:
+            a[i, i] = 1.0
+    nb_cholesky(a, lo, ridge, True)
+    n_free = 0
+    n_det = 0
+    x = np.empty(d)
+    for i in range(d):
+        if not free[i]:
+            determined[i] = True
+            continue
+        # column i of L⁻¹: solve L x = e_i (x_j = 0 for j < i)
+        var = 0.0
+        for r in range(i, d):
+            t = 1.0 if r == i else 0.0
+            for k in range(i, r):
+                t -= lo[r, k] * x[k]
+            x[r] = t / lo[r, r]
+            var += x[r] * x[r]
+        determined[i] = var <= det_var_max[i]
+        n_free += 1
+        if determined[i]:
+            n_det += 1
+        else:
+            hold[i] = hold_info[i]
+    nb_add_hold(dof_start, dof_count, rot_mode, q, hold, H)
+    cost = nb_cost(marker_segment, seg_R, markers, observed, used, user_w, w_local, q, qs, free,
+                   prior_info, prior_mean, hold)
     lam = LAMBDA0
     it = 0
     converged = False
@@ -463,7 +524,7 @@ def nb_fit(
         nb_forward(parent, joint_type, dof_start, pre_R, pre_t, post_R, post_t, axes, marker_segment,
                    marker_local, qn, c_seg_R, c_seg_t, c_jnt_R, c_jnt_t, c_markers)
         cost_new = nb_cost(marker_segment, c_seg_R, c_markers, observed, used, user_w, w_local, qn, qs, free,
-                           prior_info, prior_mean, hold_info)
+                           prior_info, prior_mean, hold)
         if np.isfinite(cost_new) and cost_new <= cost:
             q[:] = qn
             seg_R[:] = c_seg_R
@@ -480,7 +541,7 @@ def nb_fit(
                 nb_dof_axes(joint_type, dof_start, axes, rot_mode, q, jnt_R, jnt_t, axis, pivot)
                 nb_build(joint_type, dof_start, dof_count, rot_mode, dof_kind, chain, chain_len, marker_segment,
                          seg_R, markers, axis, pivot, observed, used, user_w, w_local, q, qs, free, prior_info,
-                         prior_mean, hold_info, H, g, H_data)
+                         prior_mean, hold, H, g, H_geo, False)
         else:
             if snorm < tol:
                 converged = True
@@ -488,34 +549,6 @@ def nb_fit(
             lam *= LAMBDA_UP
             if lam > LAMBDA_MAX:
                 break
-    # determinacy: marginal data-only variance per free DOF
-    for i in range(d):
-        for j in range(d):
-            a[i, j] = H_data[i, j] if (free[i] and free[j]) else 0.0
-        if free[i]:
-            a[i, i] += ridge[i]
-        else:
-            a[i, i] = 1.0
-    nb_cholesky(a, lo, ridge, True)
-    n_free = 0
-    n_det = 0
-    x = np.empty(d)
-    for i in range(d):
-        if not free[i]:
-            determined[i] = True
-            continue
-        # column i of L⁻¹: solve L x = e_i (x_j = 0 for j < i)
-        var = 0.0
-        for r in range(i, d):
-            t = 1.0 if r == i else 0.0
-            for k in range(i, r):
-                t -= lo[r, k] * x[k]
-            x[r] = t / lo[r, r]
-            var += x[r] * x[r]
-        determined[i] = var <= det_var_max[i]
-        n_free += 1
-        if determined[i]:
-            n_det += 1
     own = np.zeros(n_seg, dtype=np.int64)
     ss = 0.0
     for m in range(n_mk):

@@ -51,7 +51,7 @@ class Constants:
     q_default: FloatArray  # (D,) replaces non-finite warm-start entries
     prior_info: FloatArray  # (D, D) prior information, zero on locked rows/columns
     prior_mean: FloatArray  # (D,)
-    hold_info: FloatArray  # (D,) information of the pull towards the warm start (0 = off)
+    hold_info: FloatArray  # (D,) information of the pull towards the warm start on undetermined DOFs
     damp_floor: FloatArray  # (D,) constant added to the damped diagonal
     step_scale: FloatArray  # (D,) 1 for angles, 1 / length scale for translations
     step_limit: FloatArray  # (D,) largest step entry
@@ -83,30 +83,33 @@ def _world_weights(skel: Skeleton, poses: Poses, k: Constants, user_w: FloatArra
 
 
 def _cost(skel: Skeleton, poses: Poses, q: FloatArray, qs: FloatArray, k: Constants, obs: FloatArray,
-          used: BoolArray, user_w: FloatArray) -> float:
+          used: BoolArray, user_w: FloatArray, hold: FloatArray) -> float:
     r = obs - poses.markers[0]
     rl = np.einsum("mji,mj->mi", poses.seg2world_R[0][skel.marker_segment], r)
     data = np.einsum("mi,mij,mj->m", rl, k.w_local, rl) * user_w
     c = float(data[used].sum())
     e = np.where(k.free, q - k.prior_mean, 0.0)
     h = q - qs
-    c += float(e @ k.prior_info @ e) + float(np.sum(np.where(k.free, k.hold_info * h * h, 0.0)))
+    c += float(e @ k.prior_info @ e) + float(np.sum(np.where(k.free, hold * h * h, 0.0)))
     return c
 
 
 def _build(skel: Skeleton, lay: TangentLayout, poses: Poses, q: FloatArray, qs: FloatArray, k: Constants,
-           obs: FloatArray, used: BoolArray, user_w: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+           obs: FloatArray, used: BoolArray, user_w: FloatArray,
+           hold: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """H, g and the unweighted H_geo = Σ JᵀJ."""
     jac = marker_jacobian(skel, q, lay)[used]  # (U, 3, D)
     ww = _world_weights(skel, poses, k, user_w)[used]
     r = (obs - poses.markers[0])[used]
     h_data = np.einsum("mia,mij,mjb->ab", jac, ww, jac)
+    h_geo = np.einsum("mia,mib->ab", jac, jac)
     g = np.einsum("mia,mij,mj->a", jac, ww, r)
     p = state_jacobian(skel, q, lay)
-    lam = k.prior_info + np.diag(k.hold_info)
-    ge = k.prior_info @ (q - k.prior_mean) + k.hold_info * (q - qs)
+    lam = k.prior_info + np.diag(hold)
+    ge = k.prior_info @ (q - k.prior_mean) + hold * (q - qs)
     h = h_data + p.T @ lam @ p
     g = g - p.T @ ge
-    return h, g, h_data
+    return h, g, h_geo
 
 
 def fit_reference(skel: Skeleton, lay: TangentLayout, k: Constants, observed: FloatArray, user_w: FloatArray,
@@ -122,12 +125,23 @@ def fit_reference(skel: Skeleton, lay: TangentLayout, k: Constants, observed: Fl
     obs = np.where(used[:, None], observed, 0.0)
     uw = np.where(used, user_w, 0.0)
     poses = forward(skel, q)
-    cost = _cost(skel, poses, q, qs, k, obs, used, uw)
-    h, g, h_data = _build(skel, lay, poses, q, qs, k, obs, used, uw)
+    no_hold = np.zeros(d)
+    h, g, h_geo = _build(skel, lay, poses, q, qs, k, obs, used, uw, no_hold)
+    ff = np.outer(free, free)
+    a = np.where(ff, h_geo, 0.0)
+    a[np.diag_indices(d)] = np.where(free, np.diag(a) + k.ridge, 1.0)
+    lo_c = cholesky(a, k.ridge, True)
+    assert lo_c is not None
+    linv = solve_triangular(lo_c, np.eye(d), lower=True, check_finite=False) if d else np.zeros((0, 0))
+    var = np.sum(linv * linv, axis=0)
+    determined = ~free | (var <= k.det_var_max)
+    hold = np.where(determined, 0.0, k.hold_info)
+    p = state_jacobian(skel, q, lay)
+    h = h + p.T @ np.diag(hold) @ p
+    cost = _cost(skel, poses, q, qs, k, obs, used, uw, hold)
     lam = LAMBDA0
     it = 0
     converged = False
-    ff = np.outer(free, free)
     while it < max_iter:
         it += 1
         a = np.where(ff, h, 0.0)
@@ -155,7 +169,7 @@ def fit_reference(skel: Skeleton, lay: TangentLayout, k: Constants, observed: Fl
         qn = retract(skel, q, delta, lay)
         qn = np.where(free, qn, k.lock_value)
         pn = forward(skel, qn)
-        cost_new = _cost(skel, pn, qn, qs, k, obs, used, uw)
+        cost_new = _cost(skel, pn, qn, qs, k, obs, used, uw, hold)
         if np.isfinite(cost_new) and cost_new <= cost:
             q, poses, cost = qn, pn, cost_new
             lam = max(lam * LAMBDA_DOWN, LAMBDA_MIN)
@@ -163,7 +177,7 @@ def fit_reference(skel: Skeleton, lay: TangentLayout, k: Constants, observed: Fl
                 converged = True
                 break
             if it < max_iter:
-                h, g, h_data = _build(skel, lay, poses, q, qs, k, obs, used, uw)
+                h, g, _ = _build(skel, lay, poses, q, qs, k, obs, used, uw, hold)
         else:
             if snorm < tol:
                 converged = True
@@ -171,13 +185,6 @@ def fit_reference(skel: Skeleton, lay: TangentLayout, k: Constants, observed: Fl
             lam *= LAMBDA_UP
             if lam > LAMBDA_MAX:
                 break
-    a = np.where(ff, h_data, 0.0)
-    a[np.diag_indices(d)] = np.where(free, np.diag(a) + k.ridge, 1.0)
-    lo_c = cholesky(a, k.ridge, True)
-    assert lo_c is not None
-    linv = solve_triangular(lo_c, np.eye(d), lower=True, check_finite=False) if d else np.zeros((0, 0))
-    var = np.sum(linv * linv, axis=0)
-    determined = ~free | (var <= k.det_var_max)
     markers = poses.markers[0]
     seg_r, seg_t = poses.seg2world_R[0], poses.seg2world_t[0]
     r = observed - markers
@@ -188,15 +195,15 @@ def fit_reference(skel: Skeleton, lay: TangentLayout, k: Constants, observed: Fl
     loc_t = np.empty((n_seg, 3))
     for s in range(n_seg):
         d0, c = int(skel.dof_start[s]), int(skel.dof_count[s])
-        p = int(skel.parent[s])
+        par = int(skel.parent[s])
         occluded[s] = bool(own[s] < k.own_needed[s]) or not bool(determined[d0 : d0 + c].all()) or (
-            p >= 0 and bool(occluded[p])
+            par >= 0 and bool(occluded[par])
         )
-        if p < 0:
+        if par < 0:
             loc_r[s], loc_t[s] = seg_r[s], seg_t[s]
         else:
-            loc_r[s] = seg_r[p].T @ seg_r[s]
-            loc_t[s] = seg_r[p].T @ (seg_t[s] - seg_t[p])
+            loc_r[s] = seg_r[par].T @ seg_r[s]
+            loc_t[s] = seg_r[par].T @ (seg_t[s] - seg_t[par])
     n_used = int(used.sum())
     n_free = int(free.sum())
     stats = np.zeros(N_STATS)

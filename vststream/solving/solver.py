@@ -9,14 +9,16 @@ analytic Jacobians in exp-map tangent coordinates (``vststream.kinematics.jacobi
   entries of each joint; Vicon's covariances are range-based and wide, so the prior decides
   only what the markers leave open; roots get no prior unless ``root_prior``: a root's MEAN is
   a place in the volume, not a statistic of the motion, so an unseen root stays at the warm
-  start), plus an optional pull towards the warm start
-  (``hold_sd_rad``, off by default) that keeps an unseen segment where it was instead of
-  sending it to the MEAN;
+  start), plus a pull towards the warm start (``hold_sd_rad``: the expected change per frame,
+  None = off) on the DOFs
+  the seen markers do not determine: an unseen hand stays where it was and relaxes slowly
+  towards the MEAN instead of jumping there, and a seen segment is never biased by it;
 - locked DOFs (numbers in ``T``) are held at their values;
 - LM damping with accept/reject: the objective never rises, whatever the input; steps are
   bounded (``MAX_STEP_RAD``, ``MAX_STEP_MM``);
-- per DOF, a determinacy test on the data alone (marginal standard deviation below
-  ``determined_sd_rad``, or ``determined_sd_rad · length_scale_mm`` for translations); a
+- per DOF, a determinacy test on the geometry of the seen markers (the DOF's marginal standard
+  deviation for 1 mm of marker noise below ``determined_sd_rad``, or ``determined_sd_rad ·
+  length_scale_mm`` for translations), evaluated at the warm start; a
   segment with an undetermined DOF, or an occluded parent, or fewer than
   ``min_markers_per_segment`` of its own markers in view, is flagged occluded.
 
@@ -90,7 +92,7 @@ class Solver:
         min_markers_per_segment: int = 0,
         backend: Backend = "numba",
         marker_noise_mm: float = 1.0,
-        hold_sd_rad: float | None = None,
+        hold_sd_rad: float | None = 0.05,
         determined_sd_rad: float = 0.1,
         length_scale_mm: float = 100.0,
         quality_scale_mm: float = 10.0,

@@ -100,7 +100,7 @@ class DaemonProcess:
     def url(self) -> str:
         return f"ws://127.0.0.1:{self.ws_port}"
 
-    def wait_listening(self, timeout_s: float = 30.0) -> None:
+    def wait_listening(self, timeout_s: float = 60.0) -> None:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:

@@ -1,0 +1,326 @@
+"""End-to-end: the real ``vststream serve`` process, driven by simulators/emit.py over UDP, read by real
+WebSocket clients. Faults: garbage and oversized messages, many connections, wrong token, junk UDP flood,
+a source that goes silent and comes back, the simulator killed, SIGTERM and SIGKILL during recording,
+a config with five mistakes. The daemon stays up and the other clients are unaffected."""
+
+from __future__ import annotations
+
+import asyncio
+import http.client
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import orjson
+import pytest
+from websockets.asyncio.client import connect
+from websockets.exceptions import ConnectionClosed, InvalidStatus
+
+from tests.e2e.helpers import ROOT, DaemonProcess, free_port
+from vststream.client import Client
+from vststream.wire import recording, vstm
+
+pytestmark = [pytest.mark.e2e, pytest.mark.timeout(180)]
+
+EMIT = str(ROOT / "simulators" / "emit.py")
+
+
+def emitter(port: int, *, rate: int = 120, frames: int = 0, seed: int = 1) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [sys.executable, EMIT, "--transport", "udp", "--to", f"127.0.0.1:{port}", "--scenario", "walk",
+         "--rate", str(rate), "--ghosts", "3", "--frames", str(frames), "--seed", str(seed)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT,
+    )
+
+
+def stop(proc: subprocess.Popen[bytes]) -> None:
+    if proc.poll() is None:
+        proc.kill()
+    proc.wait(timeout=10)
+
+
+def http_get(port: int, path: str) -> tuple[int, str]:
+    c = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+    try:
+        c.request("GET", path)
+        r = c.getresponse()
+        return r.status, r.read().decode()
+    finally:
+        c.close()
+
+
+def metric(body: str, name: str) -> float:
+    total = 0.0
+    for line in body.splitlines():
+        if line.startswith(name) and not line.startswith("#"):
+            total += float(line.rsplit(" ", 1)[1])
+    return total
+
+
+async def frames_from(url: str, n: int, timeout_s: float = 20.0, **kw: object) -> list[int]:
+    got: list[int] = []
+    async with Client(url, reconnect=False, **kw) as c:  # type: ignore[arg-type]
+        async def loop() -> None:
+            async for f in c:
+                got.append(f.frame)
+                if len(got) >= n:
+                    return
+
+        await asyncio.wait_for(loop(), timeout_s)
+    return got
+
+
+@pytest.fixture(scope="module")
+def live() -> Iterator[tuple[DaemonProcess, int]]:
+    """One daemon with a UDP source fed by a walking simulated subject (120 Hz, 3 ghosts)."""
+    src_port = free_port(socket.SOCK_DGRAM)
+    d = DaemonProcess("--source", f"udp://127.0.0.1:{src_port}", "--token", "tok",
+                      env={"VSTSTREAM_HEALTH_STALE_AFTER_S": "0.5"})
+    d.wait_listening()
+    em = emitter(src_port)
+    try:
+        yield d, src_port
+    finally:
+        stop(em)
+        code, out = d.stop()
+        assert code == 0, out
+
+
+def _auth(d: DaemonProcess) -> str:
+    return d.url + "/?token=tok"
+
+
+async def test_streams_frames_and_reports_health(live: tuple[DaemonProcess, int]) -> None:
+    d, _ = live
+    got = await frames_from(_auth(d), 60)
+    assert got == sorted(got) and len(set(got)) == 60
+    status, body = await asyncio.to_thread(http_get, d.ws_port, "/healthz")
+    assert status == 200 and body.startswith("ok")
+    status, body = await asyncio.to_thread(http_get, d.ws_port, "/metrics")
+    assert status == 200 and metric(body, "vststream_frames_out_total") > 0
+    assert "vststream_stage_latency_us_bucket" in body
+
+
+async def test_wrong_token_is_refused_before_upgrade(live: tuple[DaemonProcess, int]) -> None:
+    d, _ = live
+    for url in (d.url, d.url + "/?token=nope"):
+        with pytest.raises(InvalidStatus) as info:
+            async with connect(url, compression=None):
+                pass
+        assert info.value.response.status_code == 401
+    async with connect(d.url, compression=None, additional_headers={"Authorization": "Bearer tok"}) as ws:
+        assert orjson.loads(await asyncio.wait_for(ws.recv(), 5))["type"] == "hello"
+
+
+async def test_garbage_and_oversized_messages(live: tuple[DaemonProcess, int]) -> None:
+    d, _ = live
+    async with connect(_auth(d), compression=None) as bad, connect(_auth(d), compression=None) as good:
+        for junk in ["{", "null", '{"type":"subscribe","fields":[1]}', "\u00ff" * 100]:
+            await bad.send(junk)
+        errors = 0
+        while errors < 4:
+            m = orjson.loads(await asyncio.wait_for(bad.recv(), 5))
+            if m["type"] == "error":
+                errors += 1
+        await bad.send(b"\x00" * 10)  # binary junk
+        await bad.send("x" * (1 << 20))  # over max_message_bytes: this client is closed with 1009
+        with pytest.raises(ConnectionClosed) as info:
+            for _ in range(10_000):
+                await asyncio.wait_for(bad.recv(), 5)
+        assert info.value.rcvd is not None and info.value.rcvd.code == 1009
+        seen = []
+        while len(seen) < 30:
+            m = orjson.loads(await asyncio.wait_for(good.recv(), 5))
+            if m["type"] == "frame":
+                seen.append(m["frame"])
+        assert seen == sorted(seen)
+
+
+async def test_many_connections(live: tuple[DaemonProcess, int]) -> None:
+    """One client opens 500 connections (bounded in number and time); the daemon stays up."""
+    d, _ = live
+    n = 500
+    sem = asyncio.Semaphore(50)
+    opened: list[object] = []
+
+    async def one() -> None:
+        async with sem:
+            ws = await connect(_auth(d), compression=None, open_timeout=20, close_timeout=1)
+            opened.append(ws)
+            ws.transport.pause_reading()  # and never read: the server must cope
+
+    results = await asyncio.wait_for(asyncio.gather(*(one() for _ in range(n)), return_exceptions=True), 90)
+    failures = [r for r in results if isinstance(r, BaseException)]
+    assert len(opened) + len(failures) == n and len(opened) >= n // 2, failures[:3]
+    status, body = await asyncio.to_thread(http_get, d.ws_port, "/metrics")
+    assert status == 200 and metric(body, "vststream_ws_clients") >= len(opened) * 0.5
+    # a well-behaved client is served while the others hang around
+    got = await frames_from(_auth(d), 30)
+    assert got == sorted(got)
+    for ws in opened:
+        ws.transport.abort()  # type: ignore[attr-defined]
+    await asyncio.sleep(1.0)
+    got = await frames_from(_auth(d), 10)
+    assert len(got) == 10
+
+
+async def test_udp_junk_flood_at_the_source(live: tuple[DaemonProcess, int]) -> None:
+    d, src_port = live
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rng = os.urandom
+    sent = 0
+    for i in range(20_000):
+        payload = rng(1 + i % 700) if i % 3 else b"VSTM\x01\x00" + rng(30)
+        try:
+            sock.sendto(payload, ("127.0.0.1", src_port))
+            sent += 1
+        except BlockingIOError:
+            pass
+    sock.close()
+    got = await frames_from(_auth(d), 60)
+    assert got == sorted(got)
+    _, body = await asyncio.to_thread(http_get, d.ws_port, "/metrics")
+    assert metric(body, "vststream_corrupt_total") > 0
+    status, _ = await asyncio.to_thread(http_get, d.ws_port, "/healthz")
+    assert status == 200
+
+
+def test_source_silent_killed_and_back() -> None:
+    src_port = free_port(socket.SOCK_DGRAM)
+    d = DaemonProcess("--source", f"udp://127.0.0.1:{src_port}", env={"VSTSTREAM_HEALTH_STALE_AFTER_S": "0.5"})
+    try:
+        d.wait_listening()
+        em = emitter(src_port, seed=2)
+
+        async def scenario() -> None:
+            async with Client(d.url) as c:
+                frames: list[int] = []
+
+                async def read() -> None:
+                    async for f in c:
+                        frames.append(f.frame)
+
+                reader = asyncio.create_task(read())
+                try:
+                    for _ in range(200):
+                        if len(frames) > 30:
+                            break
+                        await asyncio.sleep(0.05)
+                    assert len(frames) > 30
+                    em.send_signal(signal.SIGKILL)  # the simulator dies mid-stream
+                    em.wait(timeout=10)
+                    await asyncio.sleep(1.5)
+                    status, body = await asyncio.to_thread(http_get, d.ws_port, "/healthz")
+                    assert status == 503 and "silent" in body
+                    before = len(frames)
+                    em2 = emitter(src_port, seed=3)  # the source comes back
+                    try:
+                        for _ in range(400):
+                            if len(frames) > before + 30:
+                                break
+                            await asyncio.sleep(0.05)
+                        assert len(frames) > before + 30
+                        status, _ = await asyncio.to_thread(http_get, d.ws_port, "/healthz")
+                        assert status == 200
+                    finally:
+                        stop(em2)
+                finally:
+                    reader.cancel()
+
+        asyncio.run(scenario())
+    finally:
+        stop(em)
+        code, out = d.stop()
+    assert code == 0, out
+
+
+def _read_recordings(directory: Path) -> tuple[int, list[dict[str, object]]]:
+    raw = 0
+    for p in sorted(directory.glob("*.vstm")):
+        for msg in recording.iter_recording(p):
+            assert isinstance(vstm.decode(msg), vstm.Decoded)
+            raw += 1
+    lines: list[dict[str, object]] = []
+    for p in sorted(directory.glob("*.jsonl")):
+        text = p.read_bytes()
+        complete = text[: text.rfind(b"\n") + 1]
+        lines.extend(orjson.loads(line) for line in complete.splitlines())
+    return raw, lines
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+def test_signal_during_recording_keeps_what_was_recorded(tmp_path: Path, sig: signal.Signals) -> None:
+    src_port = free_port(socket.SOCK_DGRAM)
+    d = DaemonProcess("--source", f"udp://127.0.0.1:{src_port}", "--record", str(tmp_path))
+    em = None
+    try:
+        d.wait_listening()
+        em = emitter(src_port, seed=4)
+
+        async def watch() -> tuple[list[int], int | None]:
+            seen: list[int] = []
+            close_code = None
+            async with connect(d.url, compression=None, close_timeout=1) as ws:
+                try:
+                    while True:
+                        m = orjson.loads(await asyncio.wait_for(ws.recv(), 10))
+                        if m["type"] == "frame":
+                            seen.append(m["frame"])
+                        if len(seen) == 100:
+                            time.sleep(1.1)  # past one flush interval
+                            d.proc.send_signal(sig)
+                except ConnectionClosed as exc:
+                    close_code = exc.rcvd.code if exc.rcvd is not None else None
+            return seen, close_code
+
+        seen, close_code = asyncio.run(watch())
+        code = d.proc.wait(timeout=15)
+    finally:
+        if em is not None:
+            stop(em)
+        d.stop()
+    raw, lines = _read_recordings(tmp_path)
+    assert lines[0]["type"] == "hello"
+    recorded = {int(m["frame"]) for m in lines if m["type"] == "frame"}  # type: ignore[call-overload]
+    first_100 = set(seen[:100])
+    assert first_100 <= recorded, f"lost {sorted(first_100 - recorded)[:10]}"
+    assert raw >= len(recorded)
+    if sig == signal.SIGTERM:
+        assert code == 0 and close_code == 1001
+    else:
+        assert code == -signal.SIGKILL
+
+
+def test_five_config_mistakes_all_reported(tmp_path: Path) -> None:
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(
+        'sources = ["bogus://x"]\nmodels = ["/no/such/model.vsk"]\n'
+        '[websocket]\nlisten = "nowhere"\nping_interval_s = -2\n'
+        '[record]\nflush_interval_s = 5\n'
+    )
+    r = subprocess.run(
+        [sys.executable, "-m", "vststream", "serve", "--config", str(cfg)],
+        capture_output=True, text=True, timeout=60, cwd=ROOT,
+        env={k: v for k, v in os.environ.items() if not k.startswith("VSTSTREAM_")},
+    )
+    assert r.returncode == 2
+    for needle in ("sources[0]", "models[0]", "websocket.listen", "websocket.ping_interval_s", "record.flush_interval_s"):
+        assert needle in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_config_show_prints_the_effective_values(tmp_path: Path) -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "vststream", "config", "--show", "--ws", "127.0.0.1:9999", "--token", "secret"],
+        capture_output=True, text=True, timeout=60, cwd=ROOT,
+        env={**{k: v for k, v in os.environ.items() if not k.startswith("VSTSTREAM_")}, "VSTSTREAM_UDP_TARGETS": "127.0.0.1:9100"},
+    )
+    assert r.returncode == 0, r.stderr
+    assert 'listen = "127.0.0.1:9999"  # command line' in r.stdout
+    assert 'targets = ["127.0.0.1:9100"]  # environment' in r.stdout
+    assert "secret" not in r.stdout and "********" in r.stdout

@@ -18,6 +18,7 @@ Flag bits other than bit 0 are ignored on decode (a later version may define the
 from __future__ import annotations
 
 import enum
+import math
 import struct
 from dataclasses import dataclass
 
@@ -107,9 +108,11 @@ def decode(data: bytes | bytearray | memoryview) -> Decoded | Rejected:
     residuals = res_raw * RESIDUAL_UNIT_MM
     residuals[res_raw == NO_RESIDUAL] = np.nan
     ids: IntArray | None = rec["id"].astype(np.int64) if flags & FLAG_IDS else None
-    keep = np.isfinite(xyz).all(axis=1)
-    invalid = n - int(np.count_nonzero(keep))
-    if invalid:
+    invalid = 0
+    # fast path: one reduction (a float64 sum of float32 values cannot overflow) says all rows are finite
+    if not math.isfinite(float(xyz.sum())):
+        keep = np.isfinite(xyz).all(axis=1)
+        invalid = n - int(np.count_nonzero(keep))
         xyz = xyz[keep]
         residuals = residuals[keep]
         ids = None if ids is None else ids[keep]

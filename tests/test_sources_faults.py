@@ -357,3 +357,38 @@ def test_registry_lists_builtins_and_rejects_unknown_schemes() -> None:
         open_source("file://x.txt")
     with pytest.raises(SourceError, match="no scheme"):
         open_source("just-a-path")
+
+
+async def test_serial_wait_for_a_device_that_is_not_there_yet(tmp_path: Path) -> None:
+    link = tmp_path / "ttyLATER"
+    async with open_source(f"serial://{link}?wait=1&backoff_max=0.1") as src:
+        assert isinstance(src, SerialSource) and not src.connected
+        await asyncio.sleep(0.3)
+        assert src.reopen_attempts >= 2
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                str(EMIT),
+                "--transport",
+                "serial",
+                "--pty",
+                "--scenario",
+                "synthetic",
+                "--rate",
+                "200",
+                "--frames",
+                "0",
+                "--points",
+                "3",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            link.symlink_to(first_line(proc, "serial device:"))
+            f = await _next(src, timeout=10.0)
+            assert f.n == 3  # type: ignore[attr-defined]
+            assert src.connected and src.counters.reconnects == 0
+        finally:
+            stop(proc)

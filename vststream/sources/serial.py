@@ -5,7 +5,9 @@ When the device disappears (unplugged, the emulator closed its pty) the source r
 iterating (no frames) and reopens the *path* with capped exponential backoff, so a symlink is
 followed anew at each attempt; each successful reopen counts in ``reconnects``.
 
-Query: ``baud`` (default 921600), ``queue`` (frames, default 64), ``backoff_max`` (s, default 2.0).
+Query: ``baud`` (default 921600), ``queue`` (frames, default 64), ``backoff_max`` (s, default 2.0),
+``wait=1`` (a device that is absent at open is waited for, as if it had just vanished, instead of
+being a ``SourceError``).
 The transport is pyserial-asyncio-fast (extra ``vststream[serial]``).
 """
 
@@ -57,6 +59,8 @@ class SerialSource(Source):
         self.baud = url.get_int("baud", DEFAULT_BAUD)
         self.queue_frames = url.get_int("queue", DEFAULT_QUEUE_FRAMES)
         self.backoff_max_s = url.get_float("backoff_max", DEFAULT_BACKOFF_MAX_S)
+        self.wait = url.get_bool("wait", False)
+        self._ever_connected = False
         if self.baud <= 0 or self.queue_frames < 1 or self.backoff_max_s <= 0:
             raise SourceError(f"source URL {url.raw!r}: baud, queue and backoff_max must be positive")
         self.decoder = SerialFrameDecoder()
@@ -100,29 +104,36 @@ class SerialSource(Source):
         return proto
 
     async def open(self) -> None:
+        proto: _Protocol | None = None
         try:
             proto = await self._connect()
         except MissingExtraError:
             raise
         except Exception as exc:  # pyserial raises SerialException / OSError with the reason
-            raise SourceError(f"cannot open serial device {self.device!r}: {exc}") from exc
-        log.info("serial source open on %s (%s) at %d baud", self.device, self.opened_path, self.baud)
+            if not self.wait:
+                raise SourceError(f"cannot open serial device {self.device!r}: {exc}") from exc
+            log.warning("serial device %s is not there yet (%s); waiting for it", self.device, exc)
+        else:
+            self._ever_connected = True
+            log.info("serial source open on %s (%s) at %d baud", self.device, self.opened_path, self.baud)
         self._task = asyncio.create_task(self._supervise(proto), name=f"serial {self.device}")
 
-    async def _supervise(self, proto: _Protocol) -> None:
+    async def _supervise(self, proto: _Protocol | None) -> None:
         """Wait for the device to go away, then reopen it with capped exponential backoff."""
         while not self._closed:
-            exc = await proto.lost
-            self.connected = False
-            self._transport = None
-            if self._closed:
-                return
-            log.warning(
-                "serial device %s went away (%s); reopening with backoff up to %.1f s",
-                self.device,
-                exc or "closed",
-                self.backoff_max_s,
-            )
+            if proto is not None:
+                exc = await proto.lost
+                self.connected = False
+                self._transport = None
+                self.decoder.feed(b"\x00")  # a partial frame from before the loss must not join new bytes
+                if self._closed:
+                    return
+                log.warning(
+                    "serial device %s went away (%s); reopening with backoff up to %.1f s",
+                    self.device,
+                    exc or "closed",
+                    self.backoff_max_s,
+                )
             delay = BACKOFF_FIRST_S
             self.reopen_attempts = 0
             while not self._closed:
@@ -138,9 +149,12 @@ class SerialSource(Source):
                 if self._closed:
                     self._close_transport()
                     return
-                self.counters.reconnects += 1
-                self.decoder.feed(b"\x00")  # a partial frame from before the loss must not join new bytes
-                log.warning("serial device %s is back (%s)", self.device, self.opened_path)
+                if self._ever_connected:
+                    self.counters.reconnects += 1
+                    log.warning("serial device %s is back (%s)", self.device, self.opened_path)
+                else:
+                    log.info("serial device %s appeared (%s)", self.device, self.opened_path)
+                self._ever_connected = True
                 break
 
     def _on_bytes(self, data: bytes) -> None:

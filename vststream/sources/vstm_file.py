@@ -43,7 +43,6 @@ class VstmFileSource(Source):
         self._pending: list[bytes] = []
         self._warn = RateLimitedLog(log)
         self.start_us: int | None = None
-        self._pass = 0
         self._frame_offset = 0
         self._time_offset_us = 0
         self._first_t: int | None = None
@@ -126,8 +125,7 @@ class VstmFileSource(Source):
             if self._first_frame is None:
                 self._first_frame = out.frame
                 self._first_t = out.t_capture_us
-            if self._pass == 0:
-                self._last_frame, self._last_t = out.frame, out.t_capture_us
+            self._last_frame, self._last_t = out.frame, out.t_capture_us
             # pacing: by capture time when known, else one period after the previous frame
             if out.t_capture_us and self._first_t:
                 self._sched_s = (out.t_capture_us - self._first_t + self._time_offset_us) / 1e6

@@ -125,3 +125,52 @@ def test_emitter_records_what_the_simulator_makes(tmp_path: Path) -> None:
         assert isinstance(d, vstm.Decoded) and d.frame == f.frame and d.t_capture_us == f.t_capture_us
         np.testing.assert_array_equal(d.points, f.points.astype(np.float32).astype(np.float64))
         assert rows[i]["labels"] == f.labels() and rows[i]["n_ghosts"] == f.n_ghosts
+
+
+def test_serial_device_transport_writes_framed_messages() -> None:
+    import os
+    import pty
+    import subprocess
+    import sys
+    import tty
+
+    from tests.test_sources_contract import EMIT
+    from vststream.wire import serial_stream
+
+    master, slave = pty.openpty()
+    tty.setraw(slave)
+    name = os.ttyname(slave)
+    try:
+        cmd = [
+            sys.executable,
+            str(EMIT),
+            "--transport",
+            "serial",
+            "--device",
+            name,
+            "--baud",
+            "115200",
+            "--scenario",
+            "synthetic",
+            "--points",
+            "4",
+            "--frames",
+            "20",
+            "--fast",
+        ]
+        subprocess.run(cmd, check=True, timeout=60, capture_output=True)
+        dec = serial_stream.SerialFrameDecoder()
+        msgs: list[bytes] = []
+        os.set_blocking(master, False)
+        deadline = time.monotonic() + 5.0
+        while len(msgs) < 20 and time.monotonic() < deadline:
+            try:
+                msgs += dec.feed(os.read(master, 65536))
+            except BlockingIOError:
+                time.sleep(0.01)
+    finally:
+        os.close(slave)
+        os.close(master)
+    frames = [vstm.decode(m) for m in msgs]
+    assert [f.frame for f in frames if isinstance(f, vstm.Decoded)] == list(range(20))
+    assert dec.counters.resyncs == 0

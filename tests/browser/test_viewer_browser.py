@@ -303,3 +303,58 @@ def test_live_without_marker_positions_draws_no_predictions(page: Any) -> None:
         page.wait_for_function(f"() => document.getElementById('missing').textContent.split(' ')"
                                f".includes('{synthetic.NEVER_LABELED}')", timeout=WAIT_MS)
         assert page.evaluate("vstViewer.screenPositionOf('Pelvis')") is not None
+
+
+def test_follow_subject_centres_it_and_panning_stops_following(page: Any, take: Path,
+                                                               processes: list[ServerProcess]) -> None:
+    srv = _view(take, "--paused").start()
+    processes.append(srv)
+    page.goto(srv.url)
+    page.wait_for_function("() => vstViewer.markerStates().length > 0", timeout=WAIT_MS)
+    centre = page.evaluate("(() => { const r = document.getElementById('view').getBoundingClientRect();"
+                           " return {x: r.left + r.width / 2, y: r.top + r.height / 2}; })()")
+    start = page.evaluate("vstViewer.screenPositionOf('Pelvis')")
+    assert math.hypot(start["x"] - centre["x"], start["y"] - centre["y"]) > 5   # default view aims lower
+    page.check("#follow")
+    page.wait_for_function(
+        f"() => {{ const p = vstViewer.screenPositionOf('Pelvis');"
+        f" return Math.hypot(p.x - {centre['x']}, p.y - {centre['y']}) < 1; }}", timeout=WAIT_MS)
+    page.mouse.move(300, 600)
+    page.mouse.down(button="right")
+    page.mouse.move(340, 620, steps=3)
+    page.mouse.up(button="right")
+    assert page.is_checked("#follow") is False
+
+
+def test_touch_one_finger_orbits_two_fingers_zoom(page: Any, take: Path, processes: list[ServerProcess]) -> None:
+    srv = _view(take, "--paused").start()
+    processes.append(srv)
+    page.goto(srv.url)
+    page.wait_for_function("() => vstViewer.markerStates().length > 0", timeout=WAIT_MS)
+    cdp = page.context.new_cdp_session(page)
+
+    def touch(kind: str, *points: tuple[float, float]) -> None:
+        cdp.send("Input.dispatchTouchEvent", {
+            "type": kind, "touchPoints": [{"x": x, "y": y, "id": i + 1} for i, (x, y) in enumerate(points)]})
+
+    def spread() -> float:
+        a = page.evaluate("vstViewer.screenPositionOf('LASI')")
+        b = page.evaluate("vstViewer.screenPositionOf('RASI')")
+        return math.hypot(a["x"] - b["x"], a["y"] - b["y"])
+
+    p0 = page.evaluate("vstViewer.screenPositionOf('LASI')")
+    touch("touchStart", (300, 600))
+    for k in range(1, 7):
+        touch("touchMove", (300 + 20 * k, 600))
+    touch("touchEnd")
+    _settle(page)
+    p1 = page.evaluate("vstViewer.screenPositionOf('LASI')")
+    assert math.hypot(p1["x"] - p0["x"], p1["y"] - p0["y"]) > 10
+    s0 = spread()
+    touch("touchStart", (500, 600), (600, 600))
+    for k in range(1, 7):
+        touch("touchMove", (500 - 15 * k, 600), (600 + 15 * k, 600))
+    touch("touchEnd")
+    _settle(page)
+    assert spread() > 1.5 * s0
+    assert page.evaluate("vstViewer.selected") is None   # gestures are not clicks

@@ -27,8 +27,16 @@
     bg: "#11151c", grid: "#283040", gridMajor: "#3a4558",
     bone: "#e5e9f0", boneOccluded: "#c77d3a", stick: "rgba(136, 192, 208, 0.55)",
     labeled: "#5fd3f3", predicted: "#f0a040", residual: "#ff4d5e", unlabeled: "#8a8f98",
-    x: "#e05050", y: "#50c050", z: "#5080f0", select: "#ffffff", joint: "#e5e9f0",
+    x: "#e05050", y: "#50c050", z: "#5080f0", select: "#ffffff", joint: "#e5e9f0", label: "#c8d0dc",
   };
+  const STATS_SAMPLES = 512;              // draw / message cost samples kept for the test hook
+
+  // a fixed-size ring of numbers
+  function Ring(n) { this.v = new Float64Array(n); this.n = 0; this.i = 0; }
+  Ring.prototype.push = function (x) { this.v[this.i] = x; this.i = (this.i + 1) % this.v.length; if (this.n < this.v.length) this.n++; };
+  Ring.prototype.sorted = function () { return this.v.slice(0, this.n).sort(); };
+  Ring.prototype.mean = function () { let t = 0; for (let k = 0; k < this.n; k++) t += this.v[k]; return this.n ? t / this.n : NaN; };
+
   const KIND_LABELED = 1, KIND_PREDICTED = 2, KIND_RESIDUAL = 3, KIND_UNLABELED = 4;
   const KIND_NAMES = ["", "labeled", "predicted", "residual above threshold", "unlabeled"];
 
@@ -54,7 +62,8 @@
     framesReceived: 0, messagesBad: 0, serverErrors: 0, lastError: "",
     lastFrameNo: null, gapDropped: 0, serverDropped: 0,
     latency: new Float64Array(MAX_LATENCY_SAMPLES), latencyCount: 0, latencyNext: 0,
-    fpsMarks: [], drawCount: 0, drawMarks: [],
+    fpsMarks: [], drawCount: 0,
+    drawMs: new Ring(STATS_SAMPLES), messageMs: new Ring(STATS_SAMPLES),
     paused: false, dirty: true, scene: null, sceneFrame: null,
     topo: new Map(),        // subject name -> {segments: Map, markers: [], sticks: [], local: Map}
     replay: { frames: 0, index: 0, playing: true, speed: 1, scrubbing: false },
@@ -335,6 +344,15 @@
         ctx.fill();
       }
     }
+    // subject names above their highest joint centre
+    ctx.font = "12px system-ui, sans-serif";
+    ctx.fillStyle = COLORS.label;
+    for (const s of scene.subjects) {
+      let top = null;
+      for (const seg of scene.segments) if (seg.subject === s.name && (!top || seg.p[2] > top[2])) top = seg.p;
+      const p = top && project([top[0], top[1], top[2] + 300]);
+      if (p) ctx.fillText(s.name, p[0] - ctx.measureText(s.name).width / 2, p[1]);
+    }
     // selection ring
     const sel = findSelected(scene);
     if (sel) {
@@ -351,24 +369,34 @@
 
   function draw() {
     const frame = st.shownFrame;
+    const t0 = performance.now();
     if (frame && frame !== st.sceneFrame) {
       st.scene = buildScene(frame);
       st.sceneFrame = frame;
-      if (st.follow) followTarget();
     }
+    if (st.follow && followTarget()) st.dirty = true;   // not there yet: draw again next frame
     updateView();
     ctx.fillStyle = COLORS.bg;
     ctx.fillRect(0, 0, cssW, cssH);
     drawGrid();
     if (st.scene) drawScene(st.scene);
     st.drawCount++;
+    st.drawMs.push(performance.now() - t0);
   }
 
+  // Move the camera target a third of the way to the subject's root each draw: smooth, converges
+  // in a few frames. Returns true while it is still more than 0.5 mm away.
   function followTarget() {
-    const s = st.scene && st.scene.subjects.find((x) => x.root);
-    if (!s) return;
-    // move the target halfway each new frame: smooth, and it converges within a few frames
-    for (let k = 0; k < 3; k++) cam.target[k] += 0.5 * (s.root[k] - cam.target[k]);
+    const sel = st.selected && st.selected.subject;
+    const s = st.scene && (st.scene.subjects.find((x) => x.root && x.name === sel) || st.scene.subjects.find((x) => x.root));
+    if (!s) return false;
+    let far = 0;
+    for (let k = 0; k < 3; k++) {
+      const d = s.root[k] - cam.target[k];
+      cam.target[k] += Math.abs(d) < 0.5 ? d : d / 3;
+      far = Math.max(far, Math.abs(d));
+    }
+    return far >= 0.5;
   }
 
   function frameLoop() {
@@ -592,9 +620,11 @@
     ws.onmessage = (ev) => {
       if (st.ws !== ws) return;
       if (typeof ev.data !== "string") { st.messagesBad++; return; }
+      const t0 = performance.now();
       let m;
       try { m = JSON.parse(ev.data); } catch (e) { st.messagesBad++; return; }
       if (m && typeof m === "object") handleMessage(m); else st.messagesBad++;
+      st.messageMs.push(performance.now() - t0);
     };
     ws.onclose = () => {
       if (st.ws !== ws) return;
@@ -765,6 +795,14 @@
     get selected() { return st.selected ? Object.assign({}, st.selected) : null; },
     get missing() { return st.scene ? st.scene.missing.slice() : []; },
     screenPositionOf,
+    // cost in ms of one draw and of handling one message (parse included): median, p99, mean
+    // (browsers coarsen performance.now() to 0.1 ms or so: the mean is the figure for messages)
+    costs() {
+      const d = st.drawMs.sorted(), m = st.messageMs.sorted();
+      return { draws: d.length, drawMsP50: percentile(d, 0.5), drawMsP99: percentile(d, 0.99), drawMsMean: st.drawMs.mean(),
+               messages: m.length, messageMsP50: percentile(m, 0.5), messageMsP99: percentile(m, 0.99),
+               messageMsMean: st.messageMs.mean() };
+    },
     markerStates() {
       return st.scene ? st.scene.markers.map((m) => ({ subject: m.subject, name: m.name, state: KIND_NAMES[m.kind] })) : [];
     },

@@ -1,0 +1,357 @@
+"""End-to-end benchmark: the real daemon, fed over UDP by simulators/emit.py, read by WebSocket clients
+in another process on loopback. Prints the figures of issue 5's Targets section.
+
+    python benchmarks/bench_e2e.py                      # every scenario, short (10 s each, soak 20 s)
+    python benchmarks/bench_e2e.py --only 240x1 --seconds 20
+    python benchmarks/bench_e2e.py --only soak --soak-seconds 300   # the 5-minute soak
+    python benchmarks/bench_e2e.py --clients-impl raw   # a minimal RFC 6455 reader (cheaper per message)
+
+Scenarios: ``240x1`` (240 Hz, 1 client), ``1000x10``, ``240x200``, ``soak`` (120 Hz, 500 clients, RSS at
+start and end), ``stall`` (1000 Hz, 9 readers + 1 client that stops reading after 500 frames).
+
+Figures per scenario: frames sent by the emitter, published by the daemon (the rest were dropped by
+the latest-wins stage in front of label+solve, counted in /metrics), delivered to the worst client
+(÷ published), the server's receive→publish latency ``latency_us.total`` (p50/p99/p99.9 over every
+frame every client got), publish→client latency, daemon CPU and RSS. Both processes share this
+2-core machine with the emitter (and with other sessions): the figures are what this machine gave.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import base64
+import json
+import os
+import re
+import socket
+import struct
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+EMIT = ROOT / "simulators" / "emit.py"
+FRAME_RE = re.compile(rb'"frame":(\d+)')
+TOTAL_RE = re.compile(rb'"total":(\d+)')
+PUB_RE = re.compile(rb'"t_publish_us":(\d+)')
+LAT_RE = re.compile(rb'"latency_us":(\{[^}]*\})')
+
+
+# ------------------------------------------------------------------------------------------------
+# client process
+
+
+class _RawClient(asyncio.Protocol):
+    """A minimal RFC 6455 client: handshake, unmasked server frames, answers ping and close."""
+
+    def __init__(self, on_message: object, done: asyncio.Future[None]) -> None:
+        self.buf = bytearray()
+        self.handshaken = False
+        self.on_message = on_message
+        self.done = done
+        self.transport: asyncio.Transport | None = None
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        assert isinstance(transport, asyncio.Transport)
+        self.transport = transport
+
+    def data_received(self, data: bytes) -> None:
+        self.buf += data
+        if not self.handshaken:
+            end = self.buf.find(b"\r\n\r\n")
+            if end < 0:
+                return
+            if not self.buf.startswith(b"HTTP/1.1 101"):
+                self.transport.close()  # type: ignore[union-attr]
+                return
+            del self.buf[: end + 4]
+            self.handshaken = True
+        buf = self.buf
+        off = 0
+        while True:
+            if len(buf) - off < 2:
+                break
+            b0, b1 = buf[off], buf[off + 1]
+            ln = b1 & 0x7F
+            hdr = 2
+            if ln == 126:
+                if len(buf) - off < 4:
+                    break
+                ln = struct.unpack_from("!H", buf, off + 2)[0]
+                hdr = 4
+            elif ln == 127:
+                if len(buf) - off < 10:
+                    break
+                ln = struct.unpack_from("!Q", buf, off + 2)[0]
+                hdr = 10
+            if len(buf) - off < hdr + ln:
+                break
+            payload = bytes(buf[off + hdr : off + hdr + ln])
+            off += hdr + ln
+            op = b0 & 0x0F
+            if op in (1, 2):
+                self.on_message(payload)  # type: ignore[operator]
+            elif op == 9:
+                self._send(0xA, payload)
+            elif op == 8:
+                self._send(0x8, payload[:2])
+                self.transport.close()  # type: ignore[union-attr]
+        del buf[:off]
+
+    def _send(self, op: int, payload: bytes) -> None:
+        mask = os.urandom(4)
+        masked = bytes(b ^ mask[i % 4] for i, b in enumerate(payload))
+        self.transport.write(bytes([0x80 | op, 0x80 | len(payload)]) + mask + masked)  # type: ignore[union-attr]
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if not self.done.done():
+            self.done.set_result(None)
+
+
+async def _client_main(args: argparse.Namespace) -> None:
+    n = args.n_clients
+    frames: list[list[int]] = [[] for _ in range(n)]
+    totals: list[list[int]] = [[] for _ in range(n)]
+    e2e: list[list[int]] = [[] for _ in range(n)]
+    stages: dict[str, list[int]] = {}
+    stall_after = args.stall_after
+    probe = 1 if stall_after > 0 and n > 1 else 0  # the client whose per-stage latencies are kept
+    conns: list[object] = []
+
+    def handler(i: int, stall: bool) -> object:
+        def on_message(data: bytes) -> None:
+            head = data[:400]
+            m = FRAME_RE.search(head)
+            if m is None or not head.startswith(b'{"type":"frame"'):
+                return
+            t_rx = time.time_ns() // 1000
+            frames[i].append(int(m.group(1)))
+            t = TOTAL_RE.search(head)
+            if t:
+                totals[i].append(int(t.group(1)))
+            p = PUB_RE.search(head)
+            if p:
+                e2e[i].append(t_rx - int(p.group(1)))
+            if i == probe:
+                lat = LAT_RE.search(head)
+                if lat:
+                    for k, v in json.loads(lat.group(1)).items():
+                        stages.setdefault(k, []).append(int(v))
+            if stall and len(frames[i]) == stall_after:
+                tr = conns[i]
+                (tr.transport if hasattr(tr, "transport") else tr).pause_reading()  # type: ignore[attr-defined]
+
+        return on_message
+
+    loop = asyncio.get_running_loop()
+    if args.clients_impl == "raw":
+        for i in range(n):
+            done: asyncio.Future[None] = loop.create_future()
+            tr, _proto = await loop.create_connection(
+                lambda i=i, done=done: _RawClient(handler(i, i == 0 and stall_after > 0), done), "127.0.0.1", args.port
+            )
+            key = base64.b64encode(os.urandom(16)).decode()
+            tr.write(
+                f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{args.port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n".encode()
+            )
+            conns.append(tr)
+        tasks: list[asyncio.Task[None]] = []
+    else:
+        from websockets.asyncio.client import connect
+
+        tasks = []
+        for i in range(n):
+            # connect one at a time so conns[i] is client i
+            ws = await connect(f"ws://127.0.0.1:{args.port}", compression=None, max_size=None, open_timeout=60)
+            conns.append(ws)
+
+            async def reader(ws: object = ws, i: int = i) -> None:
+                on_message = handler(i, i == 0 and stall_after > 0)
+                try:
+                    async for msg in ws:  # type: ignore[attr-defined]
+                        on_message(msg if isinstance(msg, bytes) else msg.encode())
+                except Exception:
+                    pass
+
+            tasks.append(asyncio.create_task(reader()))
+    print("READY", flush=True)
+    await loop.run_in_executor(None, sys.stdin.readline)  # the parent says when to stop
+    for c in conns:
+        tr = c.transport if hasattr(c, "transport") else c  # type: ignore[attr-defined]
+        tr.abort()  # type: ignore[attr-defined]
+    for t in tasks:
+        t.cancel()
+    out = {"frames": frames, "totals": totals, "e2e": e2e, "stages": stages, "cpu": time.process_time()}
+    sys.stdout.write("RESULT " + json.dumps(out) + "\n")
+    sys.stdout.flush()
+
+
+# ------------------------------------------------------------------------------------------------
+# driver
+
+
+def _free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _cpu_s(pid: int) -> float:
+    parts = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(parts[11]) + int(parts[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _metrics(port: int) -> dict[str, float]:
+    body = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10).read().decode()
+    out: dict[str, float] = {}
+    for line in body.splitlines():
+        if line and not line.startswith("#") and "_bucket" not in line:
+            name, _, v = line.rpartition(" ")
+            out[name] = float(v)
+    return out
+
+
+def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: argparse.Namespace,
+                 stall: bool = False) -> dict[str, object]:
+    src_port = _free_port(socket.SOCK_DGRAM)
+    ws_port = _free_port(socket.SOCK_STREAM)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("VSTSTREAM_")}
+    env["VSTSTREAM_PIPELINE_PROCESSING"] = args.processing
+    daemon = subprocess.Popen(
+        [sys.executable, "-m", "vststream", "serve", "--source", f"udp://127.0.0.1:{src_port}",
+         "--ws", f"127.0.0.1:{ws_port}", "--log-level", "warning"],
+        cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        for _ in range(600):
+            try:
+                with socket.create_connection(("127.0.0.1", ws_port), timeout=0.2):
+                    break
+            except OSError:
+                time.sleep(0.1)
+        # warm up the labeler/solver (JIT) before measuring
+        warm = subprocess.run(
+            [sys.executable, str(EMIT), "--transport", "udp", "--to", f"127.0.0.1:{src_port}", "--scenario", "walk",
+             "--ghosts", "3", "--rate", str(rate), "--frames", str(rate * 2), "--seed", "7"],
+            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )
+        assert warm.returncode == 0
+        clients = subprocess.Popen(
+            [sys.executable, __file__, "--client-mode", "--port", str(ws_port), "--n-clients", str(n_clients),
+             "--clients-impl", args.clients_impl, "--stall-after", "500" if stall else "0"],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        )
+        assert clients.stdout is not None and clients.stdin is not None
+        line = clients.stdout.readline()
+        assert line.startswith("READY"), line
+        time.sleep(0.5)
+        m0 = _metrics(ws_port)
+        rss0, cpu0, t0 = _rss_mb(daemon.pid), _cpu_s(daemon.pid), time.monotonic()
+        n_frames = int(rate * seconds)
+        emit = subprocess.Popen(
+            [sys.executable, str(EMIT), "--transport", "udp", "--to", f"127.0.0.1:{src_port}", "--scenario", "walk",
+             "--ghosts", "3", "--rate", str(rate), "--frames", str(n_frames), "--seed", "1"],
+            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )
+        rss_mid = []
+        while emit.poll() is None:
+            time.sleep(1.0)
+            rss_mid.append(_rss_mb(daemon.pid))
+        wall = time.monotonic() - t0
+        time.sleep(1.0)
+        cpu1, rss1 = _cpu_s(daemon.pid), _rss_mb(daemon.pid)
+        m1 = _metrics(ws_port)
+        clients.stdin.write("stop\n")
+        clients.stdin.flush()
+        res_line = ""
+        for line in clients.stdout:
+            if line.startswith("RESULT "):
+                res_line = line
+                break
+        clients.wait(timeout=60)
+        res = json.loads(res_line[7:])
+    finally:
+        daemon.terminate()
+        try:
+            daemon.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            daemon.kill()
+
+    def d(key: str) -> float:
+        return m1.get(key, 0.0) - m0.get(key, 0.0)
+
+    published = d("vststream_frames_out_total")
+    sent_in = sum(v for k, v in m1.items() if k.startswith("vststream_frames_in_total")) - sum(
+        v for k, v in m0.items() if k.startswith("vststream_frames_in_total"))
+    readers = list(range(1, n_clients)) if stall else list(range(n_clients))
+    per_client = [len(set(res["frames"][i])) for i in readers]
+    tot = np.array([v for i in readers for v in res["totals"][i]], dtype=float) / 1000.0
+    e2e = np.array([v for i in readers for v in res["e2e"][i]], dtype=float) / 1000.0
+    out: dict[str, object] = {
+        "scenario": name, "rate_hz": rate, "clients": n_clients, "seconds": round(wall, 1),
+        "emitted": n_frames, "received_by_daemon": int(sent_in), "published": int(published),
+        "process_drops": int(d('vststream_dropped_total{stage="process"}')),
+        "worst_client_frames": min(per_client) if per_client else 0,
+        "worst_client_pct_of_published": round(100.0 * min(per_client) / published, 3) if published else 0.0,
+        "ws_client_drops": int(d("vststream_ws_client_dropped_total")),
+        "total_ms_p50_p99_p999": [round(float(np.percentile(tot, q)), 3) for q in (50, 99, 99.9)] if tot.size else [],
+        "publish_to_client_ms_p50_p99": [round(float(np.percentile(e2e, q)), 3) for q in (50, 99)] if e2e.size else [],
+        "stage_ms_p50_p99": {
+            k: [round(float(np.percentile(np.array(v) / 1000.0, q)), 3) for q in (50, 99)]
+            for k, v in res["stages"].items()
+        },
+        "client_cpu_pct": round(100.0 * res["cpu"] / max(wall, 1e-9), 1),
+        "daemon_cpu_pct": round(100.0 * (cpu1 - cpu0) / max(wall, 1e-9), 1),
+        "daemon_rss_mb_start_end_max": [round(rss0, 1), round(rss1, 1), round(max(rss_mid or [rss1]), 1)],
+    }
+    if stall:
+        out["stalled_client_frames"] = len(res["frames"][0])
+        out["stalled_clients_aborted"] = int(d("vststream_ws_stalled_total"))
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--client-mode", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--port", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--n-clients", type=int, default=1, help=argparse.SUPPRESS)
+    ap.add_argument("--stall-after", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--clients-impl", choices=["websockets", "raw"], default="websockets",
+                    help="client side: the websockets library, or a minimal RFC 6455 reader (cheaper)")
+    ap.add_argument("--only", action="append", choices=["240x1", "1000x10", "240x200", "soak", "stall"])
+    ap.add_argument("--seconds", type=float, default=10.0, help="measured seconds per scenario")
+    ap.add_argument("--soak-seconds", type=float, default=20.0, help="soak duration (the target asks for 300)")
+    ap.add_argument("--processing", choices=["thread", "inline"], default="thread")
+    args = ap.parse_args()
+    if args.client_mode:
+        asyncio.run(_client_main(args))
+        return 0
+    plan = {
+        "240x1": (240, 1, args.seconds, False),
+        "1000x10": (1000, 10, args.seconds, False),
+        "240x200": (240, 200, args.seconds, False),
+        "soak": (120, 500, args.soak_seconds, False),
+        "stall": (1000, 10, args.seconds, True),
+    }
+    for name in args.only or list(plan):
+        rate, n, secs, stall = plan[name]
+        r = run_scenario(name, rate, n, secs, args, stall=stall)
+        print(json.dumps(r), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

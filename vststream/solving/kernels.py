@@ -257,13 +257,27 @@ def nb_add_hold(dof_start: IntArray, dof_count: IntArray, rot_mode: IntArray, q:
 
 
 @njit
-def nb_cholesky(a: FloatArray, lo: FloatArray, pivot_floor: FloatArray, clamp: bool) -> bool:
-    """Lower Cholesky factor of a (D, D) into lo. clamp: pivots below pivot_floor are raised to it
-    (for the determinacy test); otherwise a non-positive or non-finite pivot returns False."""
+def nb_envelope(a: FloatArray, fst: IntArray) -> None:
+    """fst[i] = column of the first non-zero in row i of a (its envelope); the Cholesky factor has
+    the same envelope, so the loops below skip the leading zeros (block-diagonal subjects)."""
     n = a.shape[0]
+    for i in range(n):
+        j = 0
+        while j < i and a[i, j] == 0.0:
+            j += 1
+        fst[i] = j
+
+
+@njit
+def nb_cholesky(a: FloatArray, lo: FloatArray, fst: IntArray, pivot_floor: FloatArray, clamp: bool) -> bool:
+    """Lower Cholesky factor of a (D, D) into lo, within the envelope fst. clamp: pivots below
+    pivot_floor are raised to it (for the determinacy test); otherwise a non-positive or
+    non-finite pivot returns False."""
+    n = a.shape[0]
+    lo[:] = 0.0
     for j in range(n):
         s = a[j, j]
-        for k in range(j):
+        for k in range(fst[j], j):
             s -= lo[j, k] * lo[j, k]
         if clamp:
             if not (s >= pivot_floor[j]):
@@ -273,27 +287,28 @@ def nb_cholesky(a: FloatArray, lo: FloatArray, pivot_floor: FloatArray, clamp: b
         ljj = np.sqrt(s)
         lo[j, j] = ljj
         for i in range(j + 1, n):
+            if fst[i] > j:
+                continue
             t = a[i, j]
-            for k in range(j):
+            for k in range(max(fst[i], fst[j]), j):
                 t -= lo[i, k] * lo[j, k]
             lo[i, j] = t / ljj
-        for i in range(j):
-            lo[i, j] = 0.0
     return True
 
 
 @njit
-def nb_chol_solve(lo: FloatArray, b: FloatArray, x: FloatArray) -> None:
+def nb_chol_solve(lo: FloatArray, fst: IntArray, b: FloatArray, x: FloatArray) -> None:
     n = b.shape[0]
     for i in range(n):
         t = b[i]
-        for k in range(i):
+        for k in range(fst[i], i):
             t -= lo[i, k] * x[k]
         x[i] = t / lo[i, i]
     for i in range(n - 1, -1, -1):
         t = x[i]
         for k in range(i + 1, n):
-            t -= lo[k, i] * x[k]
+            if fst[k] <= i:
+                t -= lo[k, i] * x[k]
         x[i] = t / lo[i, i]
 
 
@@ -456,7 +471,18 @@ def nb_fit(
             a[i, i] += ridge[i]
         else:
             a[i, i] = 1.0
-    nb_cholesky(a, lo, ridge, True)
+    fst = np.empty(d, dtype=np.int64)
+    nb_envelope(a, fst)
+    nb_cholesky(a, lo, fst, ridge, True)
+    # independent blocks (several roots): block b..e-1 when no row from e on reaches before e
+    blk_end = np.empty(d, dtype=np.int64)
+    end = d
+    low = d
+    for r in range(d - 1, -1, -1):
+        blk_end[r] = end
+        low = min(low, fst[r])
+        if low >= r:  # rows r.. do not reach before r: r starts a block
+            end = r
     n_free = 0
     n_det = 0
     x = np.empty(d)
@@ -466,9 +492,9 @@ def nb_fit(
             continue
         # column i of L⁻¹: solve L x = e_i (x_j = 0 for j < i)
         var = 0.0
-        for r in range(i, d):
+        for r in range(i, blk_end[i]):
             t = 1.0 if r == i else 0.0
-            for k in range(i, r):
+            for k in range(max(i, fst[r]), r):
                 t -= lo[r, k] * x[k]
             x[r] = t / lo[r, r]
             var += x[r] * x[r]
@@ -495,9 +521,10 @@ def nb_fit(
             else:
                 a[i, i] = 1.0
                 rhs[i] = 0.0
-        ok = nb_cholesky(a, lo, ridge, False)
+        nb_envelope(a, fst)
+        ok = nb_cholesky(a, lo, fst, ridge, False)
         if ok:
-            nb_chol_solve(lo, rhs, delta)
+            nb_chol_solve(lo, fst, rhs, delta)
             for i in range(d):
                 if not np.isfinite(delta[i]):
                     ok = False

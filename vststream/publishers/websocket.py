@@ -69,6 +69,8 @@ DEFAULT_STALL_TIMEOUT_S = 3.0
 DEFAULT_WRITE_LIMIT = 64 * 1024
 #: A connection that stays CLOSING this long (its peer does not answer the close) is aborted.
 CLOSING_ABORT_S = 2.0
+#: On shutdown, clients that have not completed the closing handshake after this are aborted (s).
+SHUTDOWN_TIMEOUT_S = 1.0
 #: Most simultaneous WebSocket clients; further upgrades get 503.
 DEFAULT_MAX_CLIENTS = 2000
 #: How often the watchdog looks for stalled clients (s).
@@ -233,7 +235,7 @@ class WebSocketPublisher(Publisher):
             self._watchdog_task.cancel()
         server.close()  # closes every connection with 1001 (going away)
         try:
-            await asyncio.wait_for(server.wait_closed(), timeout=CLOSING_ABORT_S)
+            await asyncio.wait_for(server.wait_closed(), timeout=SHUTDOWN_TIMEOUT_S)
         except TimeoutError:
             for c in list(self._clients):
                 c.ws.transport.abort()

@@ -62,6 +62,9 @@ class Kind(enum.IntEnum):
     IDS = 3
 
 
+_HEADER_KIND, _TIME_KIND, _POINT = int(Kind.HEADER), int(Kind.TIME), int(Kind.POINT)
+
+
 def make_id(kind: Kind, frame: int, index: int = 0) -> int:
     return (CAN_ID_PREFIX << 24) | (int(kind) << 22) | ((frame % FRAME10_MOD) << 12) | (index & 0xFFF)
 
@@ -99,6 +102,14 @@ def unpack_point(data: bytes) -> tuple[int, int, int]:
             q -= 1 << COORD_BITS
         out.append(q)
     return out[0], out[1], out[2]
+
+
+def unpack_points(payloads: bytes) -> npt.NDArray[np.int64]:
+    """(K, 3) signed 0.05 mm counts of K concatenated POINT payloads (vectorised ``unpack_point``)."""
+    words = np.frombuffer(payloads, dtype="<u8").view(np.int64)  # bit 63 (reserved) is masked off below
+    mask = (1 << COORD_BITS) - 1
+    q = np.stack([(words >> (COORD_BITS * k)) & mask for k in range(3)], axis=1)
+    return np.where(q & (1 << (COORD_BITS - 1)), q - (1 << COORD_BITS), q)
 
 
 def quantise(points: npt.ArrayLike) -> FloatArray:
@@ -175,7 +186,7 @@ class _Open:
     n: int | None = None
     flags: int = 0
     t_capture_us: int | None = None
-    points: dict[int, tuple[int, int, int]] = field(default_factory=dict)
+    points: dict[int, bytes] = field(default_factory=dict)
     ids: dict[int, tuple[int, int, int, int]] = field(default_factory=dict)
 
     def complete(self) -> bool:
@@ -203,7 +214,9 @@ class CanFrameAssembler:
         if not is_extended or (arbitration_id >> 24) & 0x1F != CAN_ID_PREFIX or arbitration_id >> 29:
             c.foreign += 1
             return []
-        _, kind, frame10, index = split_id(arbitration_id)
+        kind = (arbitration_id >> 22) & 0x3
+        frame10 = (arbitration_id >> 12) & 0x3FF
+        index = arbitration_id & 0xFFF
         if len(data) != 8:
             c.corrupt += 1
             return []
@@ -218,7 +231,15 @@ class CanFrameAssembler:
                 oldest = next(iter(self._open))
                 self._drop(oldest)
         payload = bytes(data)
-        if kind is Kind.HEADER:
+        if kind == _POINT:
+            if index in slot.points:
+                c.duplicates += 1
+                return []
+            if slot.n is not None and index >= slot.n:
+                c.corrupt += 1
+                return []
+            slot.points[index] = payload
+        elif kind == _HEADER_KIND:
             frame, n, flags, _ = _HEADER.unpack(payload)
             if n > MAX_POINTS or frame % FRAME10_MOD != frame10 or index != 0:
                 c.corrupt += 1
@@ -231,19 +252,11 @@ class CanFrameAssembler:
                 self._drop(frame10)
                 return []
             slot.frame, slot.n, slot.flags = frame, n, flags
-        elif kind is Kind.TIME:
+        elif kind == _TIME_KIND:
             if slot.t_capture_us is not None:
                 c.duplicates += 1
                 return []
             slot.t_capture_us = _TIME.unpack(payload)[0]
-        elif kind is Kind.POINT:
-            if index in slot.points:
-                c.duplicates += 1
-                return []
-            if slot.n is not None and index >= slot.n:
-                c.corrupt += 1
-                return []
-            slot.points[index] = unpack_point(payload)
         else:
             if index in slot.ids:
                 c.duplicates += 1
@@ -268,7 +281,7 @@ class CanFrameAssembler:
 
     def _build(self, slot: _Open) -> CanAssembled:
         n = slot.n or 0
-        q = np.array([slot.points[i] for i in range(n)], dtype=np.float64).reshape(n, 3)
+        q = unpack_points(b"".join([slot.points[i] for i in range(n)])).astype(np.float64)
         ids: IntArray | None = None
         if slot.flags & 1:
             flat = [v for g in range((n + 3) // 4) for v in slot.ids[g]]

@@ -212,3 +212,22 @@ async def test_close_sends_going_away() -> None:
         with pytest.raises(ConnectionClosed) as info:
             await asyncio.wait_for(ws.recv(), 5)
         assert info.value.rcvd is not None and info.value.rcvd.code == 1001
+
+
+async def test_dropped_notice_for_rate_all_only() -> None:
+    pub = await _publisher()
+    try:
+        async with connect(pub.url, compression=None) as all_ws, connect(pub.url, compression=None) as latest_ws:
+            await _recv(all_ws)
+            await _recv(latest_ws)
+            await latest_ws.send('{"type":"subscribe","rate":"latest"}')
+            await asyncio.sleep(0.2)
+            await _wait_clients(pub, 2)
+            for i in range(3):  # in one go: the relays get the third, the first two are replaced
+                pub.publish(pose_frame(SKEL, i))
+            assert await _recv(all_ws) == {"type": "dropped", "count": 2}
+            assert (await _recv(all_ws))["frame"] == 2
+            assert (await _recv(latest_ws))["frame"] == 2
+            assert pub.metrics.get("vststream_ws_client_dropped_total") == 4
+    finally:
+        await pub.aclose()

@@ -324,3 +324,19 @@ def test_config_show_prints_the_effective_values(tmp_path: Path) -> None:
     assert 'listen = "127.0.0.1:9999"  # command line' in r.stdout
     assert 'targets = ["127.0.0.1:9100"]  # environment' in r.stdout
     assert "secret" not in r.stdout and "********" in r.stdout
+
+
+def test_json_logs_and_default_sim_source() -> None:
+    """``serve`` with the default simulator source and ``--log-format json``: every log line is JSON."""
+    d = DaemonProcess("--log-format", "json")
+    try:
+        d.wait_listening()
+        got = asyncio.run(frames_from(d.url, 20))
+        assert len(got) == 20
+    finally:
+        code, out = d.stop()
+    assert code == 0
+    logs = [orjson.loads(line) for line in out.splitlines() if line.startswith("{")]
+    assert logs and all({"ts", "level", "logger", "msg"} <= set(rec) for rec in logs)
+    assert any("SIGTERM" in rec["msg"] for rec in logs)
+    assert any(line.startswith("vststream: websocket ws://127.0.0.1:") for line in out.splitlines())

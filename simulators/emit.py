@@ -119,7 +119,11 @@ def sim_frames(args: argparse.Namespace, start_us: int) -> FrameSource:
 
 def _jsonable(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
-        return np.where(np.isfinite(obj), obj, None).tolist() if obj.dtype.kind == "f" else obj.tolist()
+        if obj.dtype.kind != "f":
+            return obj.tolist()
+        out = obj.astype(object)
+        out[~np.isfinite(obj)] = None  # JSON has no NaN: a missing value is null
+        return out.tolist()
     if isinstance(obj, dict):
         return {str(k): _jsonable(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):

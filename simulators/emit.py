@@ -19,12 +19,15 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import fcntl
 import json
 import os
 import pty
 import select
 import socket
+import struct
 import sys
+import termios
 import time
 import tty
 from collections.abc import Callable, Iterator
@@ -171,10 +174,33 @@ def _write_all(fd: int, data: bytes) -> None:
         view = view[os.write(fd, view) :]
 
 
+def _wait_input_consumed(master_fd: int, device: str, timeout_s: float) -> None:
+    """Wait until a new reader has flushed or read its input (pyserial flushes right after opening).
+
+    One idle 0x00 byte (ignored by the decoder) goes in; once the tty's input queue is empty again,
+    the reader's flush is behind us and nothing sent from now on is thrown away.
+    """
+    try:
+        probe = os.open(device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    except OSError:
+        time.sleep(timeout_s)
+        return
+    try:
+        _write_all(master_fd, b"\x00")
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            waiting = struct.unpack("i", fcntl.ioctl(probe, termios.FIONREAD, b"\0\0\0\0"))[0]
+            if waiting == 0:
+                return
+            time.sleep(0.005)
+    finally:
+        os.close(probe)
+
+
 class PtySerialSender:
     """Streams COBS frames into a new pty; waits for a reader to open the other end."""
 
-    def __init__(self, settle_s: float = 0.3) -> None:
+    def __init__(self, settle_s: float = 5.0) -> None:
         self.master, slave = pty.openpty()
         tty.setraw(slave)
         self.device = os.ttyname(slave)
@@ -187,7 +213,7 @@ class PtySerialSender:
             self._connected = False
             time.sleep(0.02)
         if not self._connected:
-            time.sleep(self.settle_s)  # the reader flushes its input right after opening
+            _wait_input_consumed(self.master, self.device, self.settle_s)
             self._connected = True
 
     def send(self, f: EmitFrame) -> None:

@@ -392,3 +392,11 @@ async def test_serial_wait_for_a_device_that_is_not_there_yet(tmp_path: Path) ->
             assert src.connected and src.counters.reconnects == 0
         finally:
             stop(proc)
+
+
+async def test_udp_port_in_use_is_a_source_error() -> None:
+    async with open_source("udp://127.0.0.1:0") as first:
+        assert isinstance(first, UdpSource) and first.bound is not None
+        with pytest.raises(SourceError, match="cannot listen on"):
+            async with open_source(f"udp://127.0.0.1:{first.bound[1]}"):
+                pass

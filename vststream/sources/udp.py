@@ -106,7 +106,10 @@ class UdpSource(Source):
     def _make_socket(self) -> socket.socket:
         sock = socket.socket(self._family, socket.SOCK_DGRAM)
         try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            if self.group is not None:
+                # several receivers may share a multicast port; a unicast port stays exclusive so a
+                # second daemon on the same port is an error, not a silent split of the stream
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             if self.rcvbuf > 0:
                 try:
                     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.rcvbuf)

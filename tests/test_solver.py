@@ -265,6 +265,23 @@ def test_weights_zero_ignores_a_marker(solver: Solver) -> None:
     assert solver.fit(obs, q).rms_mm > 5.0
 
 
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_robust_loss_limits_a_wrong_label(backend: str) -> None:
+    rng = np.random.default_rng(19)
+    q = _random_pose(BODY, rng)
+    truth = forward(BODY, q).markers[0]
+    obs = truth + rng.normal(0, 1.0, truth.shape)
+    wrong = BODY.marker_index("LKNE")
+    obs[wrong] += [0.0, 120.0, 40.0]  # a swapped / ghost label
+    others = np.arange(BODY.n_markers) != wrong
+    plain = Solver(BODY, max_iterations=30, backend=backend).fit(obs, q)  # type: ignore[arg-type]
+    robust = Solver(BODY, max_iterations=30, robust_mm=5.0, backend=backend).fit(obs, q)  # type: ignore[arg-type]
+    err_plain = np.sqrt(np.mean(np.sum((plain.model_markers - truth)[others] ** 2, axis=1)))
+    err_robust = np.sqrt(np.mean(np.sum((robust.model_markers - truth)[others] ** 2, axis=1)))
+    assert err_robust < 0.5 * err_plain
+    assert robust.residuals[wrong] > 100.0  # the wrong label stands out instead of being fitted
+
+
 # ---------------------------------------------------------------------------------------------
 # bad input: never an exception, finite output, low quality
 
@@ -377,7 +394,7 @@ def test_local_poses_compose_to_world_poses(solver: Solver) -> None:
 @pytest.mark.parametrize("skel_name", ["body", "locked", "dummy_chain"])
 def test_numba_equals_numpy(skel_name: str) -> None:
     skel = {"body": BODY, "locked": _locked_body(), "dummy_chain": chain(JointType.DUMMY)}[skel_name]
-    kw = {"max_iterations": 4, "hold_sd_rad": 0.3}
+    kw = {"max_iterations": 4, "hold_sd_rad": 0.3, "robust_mm": 3.0}
     fast = Solver(skel, **kw)  # type: ignore[arg-type]
     ref = Solver(skel, backend="numpy", **kw)  # type: ignore[arg-type]
     rng = np.random.default_rng(17)

@@ -9,7 +9,9 @@ Algorithm (both backends):
 
 - cost(q) = Σ_m u_m r_mᵀ W_m r_m + eᵀ Λ e + Σ_i h_i (q_i − q0_i)², r_m = observed − model,
   W_m = R_s W_local,m R_sᵀ, e = q − MEAN, Λ = prior information, h = hold information, applied
-  only to the DOFs the seen markers do not determine (so it never biases a seen segment).
+  only to the DOFs the seen markers do not determine (so it never biases a seen segment);
+  with ``robust`` > 0 (mm) a marker's term is Huber's: quadratic up to ``robust`` mm of
+  residual, linear beyond (IRLS weight robust / |r| in the normal equations).
 - step: (H + λ diag(H) + floor) δ = g with H = Jᵀ W J + Pᵀ (Λ + diag h) P,
   g = Jᵀ W r − Pᵀ (Λ e + h ∘ (q − q0)), P = ∂q/∂δ; locked DOFs are removed (identity rows).
 - the step is scaled so no entry exceeds ``step_limit``; a step that does not lower the cost is
@@ -64,6 +66,7 @@ def nb_cost(
     prior_info: FloatArray,
     prior_mean: FloatArray,
     hold_info: FloatArray,
+    robust: float,
 ) -> float:
     c = 0.0
     for m in range(marker_segment.shape[0]):
@@ -81,6 +84,10 @@ def nb_cost(
         acc += l0 * (w_local[m, 0, 0] * l0 + w_local[m, 0, 1] * l1 + w_local[m, 0, 2] * l2)
         acc += l1 * (w_local[m, 1, 0] * l0 + w_local[m, 1, 1] * l1 + w_local[m, 1, 2] * l2)
         acc += l2 * (w_local[m, 2, 0] * l0 + w_local[m, 2, 1] * l1 + w_local[m, 2, 2] * l2)
+        if robust > 0.0:
+            e2 = r0 * r0 + r1 * r1 + r2 * r2
+            if e2 > robust * robust:  # Huber: linear beyond the threshold
+                acc *= (2.0 * robust * np.sqrt(e2) - robust * robust) / e2
         c += user_w[m] * acc
     d = q.shape[0]
     for i in range(d):
@@ -125,6 +132,7 @@ def nb_build(
     g: FloatArray,
     H_geo: FloatArray,
     want_geo: bool,
+    robust: float,
 ) -> None:
     """Normal equations at the current state into H (D, D), g (D,); with want_geo also the
     unweighted data-only H_geo = Σ Jᵀ J over the used markers (for the determinacy test)."""
@@ -142,6 +150,13 @@ def nb_build(
             continue
         s = marker_segment[m]
         u = user_w[m]
+        if robust > 0.0:  # IRLS weight of the Huber loss
+            e0 = observed[m, 0] - markers[m, 0]
+            e1 = observed[m, 1] - markers[m, 1]
+            e2_ = observed[m, 2] - markers[m, 2]
+            en = np.sqrt(e0 * e0 + e1 * e1 + e2_ * e2_)
+            if en > robust:
+                u *= robust / en
         # ww = u · R W_local Rᵀ
         for i in range(3):
             for j in range(3):
@@ -404,6 +419,7 @@ def nb_fit(
     max_iter: int,
     tol: float,
     max_abs: float,
+    robust: float,
     # outputs
     q: FloatArray,
     seg_R: FloatArray,
@@ -462,7 +478,7 @@ def nb_fit(
     nb_dof_axes(joint_type, dof_start, axes, rot_mode, q, jnt_R, jnt_t, axis, pivot)
     nb_build(joint_type, dof_start, dof_count, rot_mode, dof_kind, chain, chain_len, marker_segment, seg_R,
              markers, axis, pivot, observed, used, user_w, w_local, q, qs, free, prior_info, prior_mean,
-             hold, H, g, H_geo, True)
+             hold, H, g, H_geo, True, robust)
     # determinacy at the warm start: marginal variance of every free DOF for unit marker noise
     for i in range(d):
         for j in range(d):
@@ -506,7 +522,7 @@ def nb_fit(
             hold[i] = hold_info[i]
     nb_add_hold(dof_start, dof_count, rot_mode, q, hold, H)
     cost = nb_cost(marker_segment, seg_R, markers, observed, used, user_w, w_local, q, qs, free,
-                   prior_info, prior_mean, hold)
+                   prior_info, prior_mean, hold, robust)
     lam = LAMBDA0
     it = 0
     converged = False
@@ -551,7 +567,7 @@ def nb_fit(
         nb_forward(parent, joint_type, dof_start, pre_R, pre_t, post_R, post_t, axes, marker_segment,
                    marker_local, qn, c_seg_R, c_seg_t, c_jnt_R, c_jnt_t, c_markers)
         cost_new = nb_cost(marker_segment, c_seg_R, c_markers, observed, used, user_w, w_local, qn, qs, free,
-                           prior_info, prior_mean, hold)
+                           prior_info, prior_mean, hold, robust)
         if np.isfinite(cost_new) and cost_new <= cost:
             q[:] = qn
             seg_R[:] = c_seg_R
@@ -568,7 +584,7 @@ def nb_fit(
                 nb_dof_axes(joint_type, dof_start, axes, rot_mode, q, jnt_R, jnt_t, axis, pivot)
                 nb_build(joint_type, dof_start, dof_count, rot_mode, dof_kind, chain, chain_len, marker_segment,
                          seg_R, markers, axis, pivot, observed, used, user_w, w_local, q, qs, free, prior_info,
-                         prior_mean, hold, H, g, H_geo, False)
+                         prior_mean, hold, H, g, H_geo, False, robust)
         else:
             if snorm < tol:
                 converged = True

@@ -76,6 +76,19 @@ def cholesky(a: FloatArray, pivot_floor: FloatArray, clamp: bool) -> FloatArray 
     return lo
 
 
+def _huber_scale(r: FloatArray, robust: float) -> tuple[FloatArray, FloatArray]:
+    """Per marker: (cost factor, IRLS weight) of the Huber loss on |r| (mm)."""
+    e2 = np.sum(r * r, axis=1)
+    if robust <= 0.0:
+        one = np.ones(r.shape[0])
+        return one, one
+    big = e2 > robust * robust
+    safe = np.where(big, e2, 1.0)
+    cost_f = np.where(big, (2.0 * robust * np.sqrt(safe) - robust * robust) / safe, 1.0)
+    irls = np.where(big, robust / np.sqrt(safe), 1.0)
+    return cost_f, irls
+
+
 def _world_weights(skel: Skeleton, poses: Poses, k: Constants, user_w: FloatArray) -> FloatArray:
     r = poses.seg2world_R[0][skel.marker_segment]
     out: FloatArray = user_w[:, None, None] * (r @ k.w_local @ np.swapaxes(r, 1, 2))
@@ -83,10 +96,10 @@ def _world_weights(skel: Skeleton, poses: Poses, k: Constants, user_w: FloatArra
 
 
 def _cost(skel: Skeleton, poses: Poses, q: FloatArray, qs: FloatArray, k: Constants, obs: FloatArray,
-          used: BoolArray, user_w: FloatArray, hold: FloatArray) -> float:
+          used: BoolArray, user_w: FloatArray, hold: FloatArray, robust: float) -> float:
     r = obs - poses.markers[0]
     rl = np.einsum("mji,mj->mi", poses.seg2world_R[0][skel.marker_segment], r)
-    data = np.einsum("mi,mij,mj->m", rl, k.w_local, rl) * user_w
+    data = np.einsum("mi,mij,mj->m", rl, k.w_local, rl) * user_w * _huber_scale(r, robust)[0]
     c = float(data[used].sum())
     e = np.where(k.free, q - k.prior_mean, 0.0)
     h = q - qs
@@ -96,11 +109,11 @@ def _cost(skel: Skeleton, poses: Poses, q: FloatArray, qs: FloatArray, k: Consta
 
 def _build(skel: Skeleton, lay: TangentLayout, poses: Poses, q: FloatArray, qs: FloatArray, k: Constants,
            obs: FloatArray, used: BoolArray, user_w: FloatArray,
-           hold: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+           hold: FloatArray, robust: float) -> tuple[FloatArray, FloatArray, FloatArray]:
     """H, g and the unweighted H_geo = Σ JᵀJ."""
     jac = marker_jacobian(skel, q, lay)[used]  # (U, 3, D)
-    ww = _world_weights(skel, poses, k, user_w)[used]
     r = (obs - poses.markers[0])[used]
+    ww = _world_weights(skel, poses, k, user_w)[used] * _huber_scale(r, robust)[1][:, None, None]
     h_data = np.einsum("mia,mij,mjb->ab", jac, ww, jac)
     h_geo = np.einsum("mia,mib->ab", jac, jac)
     g = np.einsum("mia,mij,mj->a", jac, ww, r)
@@ -113,7 +126,8 @@ def _build(skel: Skeleton, lay: TangentLayout, poses: Poses, q: FloatArray, qs: 
 
 
 def fit_reference(skel: Skeleton, lay: TangentLayout, k: Constants, observed: FloatArray, user_w: FloatArray,
-                  q0: FloatArray, max_iter: int, tol: float, max_abs: float) -> dict[str, npt.NDArray[Any]]:
+                  q0: FloatArray, max_iter: int, tol: float, max_abs: float,
+                  robust: float = 0.0) -> dict[str, npt.NDArray[Any]]:
     """One fit, numpy. Returns the kernel's outputs by name (q, seg_R, ..., stats)."""
     d, n_seg = skel.n_dof, skel.n_segments
     free = k.free
@@ -126,7 +140,7 @@ def fit_reference(skel: Skeleton, lay: TangentLayout, k: Constants, observed: Fl
     uw = np.where(used, user_w, 0.0)
     poses = forward(skel, q)
     no_hold = np.zeros(d)
-    h, g, h_geo = _build(skel, lay, poses, q, qs, k, obs, used, uw, no_hold)
+    h, g, h_geo = _build(skel, lay, poses, q, qs, k, obs, used, uw, no_hold, robust)
     ff = np.outer(free, free)
     a = np.where(ff, h_geo, 0.0)
     a[np.diag_indices(d)] = np.where(free, np.diag(a) + k.ridge, 1.0)
@@ -138,7 +152,7 @@ def fit_reference(skel: Skeleton, lay: TangentLayout, k: Constants, observed: Fl
     hold = np.where(determined, 0.0, k.hold_info)
     p = state_jacobian(skel, q, lay)
     h = h + p.T @ np.diag(hold) @ p
-    cost = _cost(skel, poses, q, qs, k, obs, used, uw, hold)
+    cost = _cost(skel, poses, q, qs, k, obs, used, uw, hold, robust)
     lam = LAMBDA0
     it = 0
     converged = False
@@ -169,7 +183,7 @@ def fit_reference(skel: Skeleton, lay: TangentLayout, k: Constants, observed: Fl
         qn = retract(skel, q, delta, lay)
         qn = np.where(free, qn, k.lock_value)
         pn = forward(skel, qn)
-        cost_new = _cost(skel, pn, qn, qs, k, obs, used, uw, hold)
+        cost_new = _cost(skel, pn, qn, qs, k, obs, used, uw, hold, robust)
         if np.isfinite(cost_new) and cost_new <= cost:
             q, poses, cost = qn, pn, cost_new
             lam = max(lam * LAMBDA_DOWN, LAMBDA_MIN)
@@ -177,7 +191,7 @@ def fit_reference(skel: Skeleton, lay: TangentLayout, k: Constants, observed: Fl
                 converged = True
                 break
             if it < max_iter:
-                h, g, _ = _build(skel, lay, poses, q, qs, k, obs, used, uw, hold)
+                h, g, _ = _build(skel, lay, poses, q, qs, k, obs, used, uw, hold, robust)
         else:
             if snorm < tol:
                 converged = True

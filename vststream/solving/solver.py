@@ -13,6 +13,8 @@ analytic Jacobians in exp-map tangent coordinates (``vststream.kinematics.jacobi
   None = off) on the DOFs
   the seen markers do not determine: an unseen hand stays where it was and relaxes slowly
   towards the MEAN instead of jumping there, and a seen segment is never biased by it;
+- optional robust loss (``robust_mm``): Huber on each marker's residual, so one wrong label
+  pulls the fit linearly instead of quadratically (off by default: plain least squares);
 - locked DOFs (numbers in ``T``) are held at their values;
 - LM damping with accept/reject: the objective never rises, whatever the input; steps are
   bounded (``MAX_STEP_RAD``, ``MAX_STEP_MM``);
@@ -80,7 +82,8 @@ def _spd_inverse(c: FloatArray) -> FloatArray:
 
 
 class Solver:
-    """Compiled once per skeleton; ``fit`` once per frame. Not thread-safe per instance."""
+    """Compiled once per skeleton; ``fit`` once per frame. ``fit`` keeps no state between calls and
+    the numba kernel releases the GIL, so subjects can be solved from several threads."""
 
     def __init__(
         self,
@@ -97,6 +100,7 @@ class Solver:
         length_scale_mm: float = 100.0,
         quality_scale_mm: float = 10.0,
         root_prior: bool = False,
+        robust_mm: float | None = None,
     ) -> None:
         if backend not in ("numba", "numpy"):
             raise ValueError(f"Solver backend must be 'numba' or 'numpy', not {backend!r}")
@@ -107,6 +111,9 @@ class Solver:
                         ("quality_scale_mm", quality_scale_mm)):
             if not (np.isfinite(v) and v >= 0.0):
                 raise ValueError(f"Solver {what} must be a finite number >= 0, got {v}")
+        if robust_mm is not None and not (np.isfinite(robust_mm) and robust_mm > 0.0):
+            raise ValueError(f"Solver robust_mm must be > 0 or None, got {robust_mm}")
+        self.robust_mm = 0.0 if robust_mm is None else float(robust_mm)
         if hold_sd_rad is not None and not (np.isfinite(hold_sd_rad) and hold_sd_rad > 0.0):
             raise ValueError(f"Solver hold_sd_rad must be > 0 or None, got {hold_sd_rad}")
         self.skel = skel
@@ -236,10 +243,11 @@ class Solver:
             determined = np.empty(d, dtype=np.bool_)
             occluded = np.empty(n, dtype=np.bool_)
             stats = np.empty(N_STATS)
-            kernel(*self._sk, *self._const, obs, uw, qs, n_it, self.tolerance, MAX_ABS_COORD_MM,
+            kernel(*self._sk, *self._const, obs, uw, qs, n_it, self.tolerance, MAX_ABS_COORD_MM, self.robust_mm,
                    q, seg_r, seg_t, loc_r, loc_t, markers, resid, used, determined, occluded, stats)
         else:
-            out = fit_reference(skel, self.layout, self.constants, obs, uw, qs, n_it, self.tolerance, MAX_ABS_COORD_MM)
+            out = fit_reference(skel, self.layout, self.constants, obs, uw, qs, n_it, self.tolerance, MAX_ABS_COORD_MM,
+                                self.robust_mm)
             q, seg_r, seg_t, loc_r, loc_t = out["q"], out["seg_R"], out["seg_t"], out["loc_R"], out["loc_t"]
             markers, resid, used = out["markers"], out["resid"], out["used"]
             determined, occluded, stats = out["determined"], out["occluded"], out["stats"]

@@ -27,6 +27,7 @@ from vststream.geometry.rotations import helical_to_matrix, matrix_to_helical
 from vststream.kinematics.forward import forward
 from vststream.kinematics.tree import JointType, Skeleton
 from vststream.labeling.assign import assign, kabsch
+from vststream.labeling.reacquire import CLUSTER_MAX_POINTS, cluster_match, rigid_groups, search_segment
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -65,6 +66,15 @@ class BootConfig:
     up_axis: int = 2
     #: seed points tried for the mean-shift centres (bounded work on large clouds).
     max_seeds: int = 24
+    #: rigidity tolerance (mm) of the segment search about joint centres.
+    search_tol_mm: float = 20.0
+    #: an ICP boot labeling this fraction of min(points, markers) is taken without the cluster search.
+    good_enough_fraction: float = 0.9
+    #: rigid-cluster candidates tried for the root, and label-and-fit passes per candidate.
+    cluster_candidates: int = 6
+    cluster_passes: int = 4
+    #: rigidity tolerance (mm) of the cluster match of Free children (a Thorax's markers vary more).
+    child_cluster_tol_mm: float = 30.0
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -83,23 +93,35 @@ def free_root(skel: Skeleton) -> int:
     return -1
 
 
+def free_roots(skel: Skeleton) -> list[int]:
+    """Every root segment with a Free joint (a model may have several: pyCGM's Pelvis, Thorax, Head)."""
+    return [s for s in range(skel.n_segments) if int(skel.parent[s]) < 0 and int(skel.joint_type[s]) == JointType.FREE]
+
+
 def move_root(skel: Skeleton, q_ref: FloatArray, rot: FloatArray, trans: FloatArray) -> FloatArray:
-    """The joint state that is ``q_ref`` moved rigidly by the world transform (rot, trans)."""
+    """The joint state that is ``q_ref`` moved rigidly by the world transform (rot, trans).
+
+    Every Free root moves; a subject without one cannot move (returned unchanged)."""
     q = q_ref.copy()
-    r = free_root(skel)
-    if r < 0:
-        return q
-    d0 = int(skel.dof_start[r])
-    pre_r = skel.pre_R[r]
-    pre_t = skel.pre_t[r]
-    rj = helical_to_matrix(q_ref[d0 : d0 + 3])
-    tj = q_ref[d0 + 3 : d0 + 6]
-    new_r = pre_r.T @ rot @ pre_r @ rj
-    new_t = pre_r.T @ (rot @ (pre_r @ tj + pre_t) + trans - pre_t)
-    q[d0 : d0 + 3] = matrix_to_helical(new_r)
-    q[d0 + 3 : d0 + 6] = new_t
+    for r in free_roots(skel):
+        d0 = int(skel.dof_start[r])
+        pre_r = skel.pre_R[r]
+        pre_t = skel.pre_t[r]
+        rj = helical_to_matrix(q_ref[d0 : d0 + 3])
+        tj = q_ref[d0 + 3 : d0 + 6]
+        new_r = pre_r.T @ rot @ pre_r @ rj
+        new_t = pre_r.T @ (rot @ (pre_r @ tj + pre_t) + trans - pre_t)
+        q[d0 : d0 + 3] = matrix_to_helical(new_r)
+        q[d0 + 3 : d0 + 6] = new_t
     q[skel.dof_locked] = skel.dof_lock_value[skel.dof_locked]
     return q
+
+
+def _yaw_part(rot: FloatArray, up_axis: int) -> FloatArray:
+    """The turn about the vertical axis closest to ``rot``."""
+    i, j = [k for k in range(3) if k != up_axis]
+    th = float(np.arctan2(rot[j, i] - rot[i, j], rot[i, i] + rot[j, j]))
+    return _rot_about(up_axis, th)
 
 
 def _rot_about(axis: int, theta: float) -> FloatArray:
@@ -159,6 +181,28 @@ def _icp(
     return cost, rot, trans
 
 
+def _search_unlabeled(
+    skel: Skeleton, fit: Any, points: FloatArray, labels: IntArray, groups: Sequence[tuple[int, IntArray]],
+    tol_mm: float,
+) -> None:
+    seg_R = np.asarray(fit.seg2world_R, dtype=np.float64)
+    seg_t = np.asarray(fit.seg2world_t, dtype=np.float64)
+    model = np.asarray(fit.model_markers, dtype=np.float64)
+    taken = np.zeros(points.shape[0], dtype=bool)
+    taken[labels[labels >= 0]] = True
+    for s, sm in groups:
+        if (labels[sm] >= 0).any():
+            continue
+        p = int(skel.parent[s])
+        centre = skel.pre_t[s].copy() if p < 0 else seg_t[p] + seg_R[p] @ skel.pre_t[s]
+        found = search_segment(centre, model[sm], points, ~taken, tol_mm=tol_mm, max_angle_rad=2.5)
+        if found is None:
+            continue
+        okf = found >= 0
+        labels[sm[okf]] = found[okf]
+        taken[found[okf]] = True
+
+
 def boot(
     skel: Skeleton,
     solver: SolverLike,
@@ -167,8 +211,132 @@ def boot(
     cfg: BootConfig | None = None,
     references: Sequence[FloatArray] = (),
 ) -> BootResult | None:
-    """Try to find the subject among ``points`` (K, 3); see the module docstring."""
+    """Try to find the subject among ``points`` (K, 3); see the module docstring.
+
+    Two hypothesis families compete: the reference pose at every centre and heading (ICP), and
+    rigid-cluster matches of the largest Free segment grown segment by segment (for subjects far
+    from the reference pose, e.g. a T-pose against an arms-down model). The result labeling the
+    most markers wins (then the lower cost)."""
     cfg = cfg or BootConfig()
+    a = _boot_icp(skel, solver, points, cfg, references)
+    if a is not None and a.n_labeled >= cfg.good_enough_fraction * min(points.shape[0], skel.n_markers):
+        return a
+    b = _boot_cluster(skel, solver, points, cfg)
+    if a is None:
+        return b
+    if b is None:
+        return a
+    return b if (b.n_labeled, -b.cost) > (a.n_labeled, -a.cost) else a
+
+
+def _pred_distance(lab: IntArray, points: FloatArray, pred: FloatArray) -> float:
+    """Mean distance of a candidate labeling's points to the predicted markers (front/back of a head)."""
+    ok = lab >= 0
+    return float(np.mean(np.linalg.norm(points[lab[ok]] - pred[ok], axis=1))) if ok.any() else float("inf")
+
+
+def _finish(
+    skel: Skeleton, solver: SolverLike, points: FloatArray, q: FloatArray, labels: IntArray, cfg: BootConfig,
+    searchable: Sequence[tuple[int, IntArray]], need: int, cost: float,
+) -> BootResult | None:
+    """Final tight labeling + fit + acceptance, shared by both boot paths."""
+    m = skel.n_markers
+    ok = labels >= 0
+    if int(ok.sum()) < 3:
+        return None
+    obs = np.full((m, 3), np.nan)
+    obs[ok] = points[labels[ok]]
+    fit = solver.fit(obs, q, iterations=cfg.refine_iterations * 3)
+    x = np.asarray(fit.model_markers, dtype=np.float64)
+    radius = cfg.refine_radii_mm[-1]
+    a = assign(x, np.full(m, radius / 4.0), points, gate=16.0, ratio=0.0)
+    labels = a.col
+    _search_unlabeled(skel, fit, points, labels, searchable, cfg.search_tol_mm)
+    ok = labels >= 0
+    n_lab = int(ok.sum())
+    if n_lab < need:
+        return None
+    obs = np.full((m, 3), np.nan)
+    obs[ok] = points[labels[ok]]
+    fit = solver.fit(obs, np.asarray(fit.q, dtype=np.float64), iterations=cfg.refine_iterations * 3)
+    rms = float(fit.rms_mm)
+    if not np.isfinite(rms) or rms > cfg.accept_rms_mm:
+        return None
+    return BootResult(labels=labels, fit=fit, cost=cost if np.isfinite(cost) else rms, n_labeled=n_lab)
+
+
+def _boot_cluster(skel: Skeleton, solver: SolverLike, points: FloatArray, cfg: BootConfig) -> BootResult | None:
+    m = skel.n_markers
+    need = max(cfg.min_markers, int(np.ceil(cfg.accept_fraction * m)))
+    if points.shape[0] < need or points.shape[0] > CLUSTER_MAX_POINTS:
+        return None
+    counts = np.bincount(skel.marker_segment, minlength=skel.n_segments)
+    free_segs = [s for s in range(skel.n_segments) if int(skel.joint_type[s]) == JointType.FREE and counts[s] >= 3]
+    roots = [s for s in free_segs if int(skel.parent[s]) < 0]
+    if not roots:
+        return None
+    root = max(roots, key=lambda s: int(counts[s]))
+    q_ref = skel.zero_state()
+    ref = forward(skel, q_ref).markers[0]
+    rm = np.flatnonzero(skel.marker_segment == root)
+    searchable = rigid_groups(skel)
+    others = sorted((s for s in free_segs if s != root), key=lambda s: -int(counts[s]))
+    matches = cluster_match(ref[rm], points, np.ones(points.shape[0], dtype=bool), tol_mm=cfg.search_tol_mm,
+                            max_results=cfg.cluster_candidates)
+    best: BootResult | None = None
+    for n_match, _, lab_r in matches:
+        if n_match < 3:
+            continue
+        labels = np.full(m, -1, dtype=np.int64)
+        labels[rm] = lab_r
+        ok = lab_r >= 0
+        rot, tr = kabsch(ref[rm[ok]], points[lab_r[ok]])
+        q = move_root(skel, q_ref, rot, tr)
+        fit: Any = None
+        for _ in range(cfg.cluster_passes):
+            lm = labels >= 0
+            obs = np.full((m, 3), np.nan)
+            obs[lm] = points[labels[lm]]
+            fit = solver.fit(obs, q, iterations=cfg.refine_iterations * 3)
+            q = np.asarray(fit.q, dtype=np.float64)
+            x = np.asarray(fit.model_markers, dtype=np.float64)
+            taken = np.zeros(points.shape[0], dtype=bool)
+            taken[labels[labels >= 0]] = True
+            for s in others:  # Free children (a pyCGM Thorax or Head): their own rigid cluster
+                sm = np.flatnonzero(skel.marker_segment == s)
+                if (labels[sm] >= 0).any():
+                    continue
+                cands = cluster_match(ref[sm], points, ~taken, tol_mm=cfg.child_cluster_tol_mm,
+                                      max_results=cfg.cluster_candidates)
+                if not cands:
+                    continue
+                top = cands[0][0]
+                near = min((c for c in cands if c[0] == top), key=lambda c: _pred_distance(c[2], points, x[sm]))
+                okc = near[2] >= 0
+                labels[sm[okc]] = near[2][okc]
+                taken[near[2][okc]] = True
+            _search_unlabeled(skel, fit, points, labels, searchable, cfg.search_tol_mm)
+            # markers close to where the fit puts them
+            free_m = np.flatnonzero(labels < 0)
+            if free_m.size:
+                taken = np.zeros(points.shape[0], dtype=bool)
+                taken[labels[labels >= 0]] = True
+                a = assign(x[free_m], np.full(free_m.size, cfg.refine_radii_mm[-2] / 4.0), points, gate=16.0, ratio=0.0,
+                           available=~taken)
+                labels[free_m] = a.col
+        res = _finish(skel, solver, points, q, labels, cfg, searchable, need, float("nan"))
+        if res is not None and (best is None or (res.n_labeled, -float(res.fit.rms_mm)) > (best.n_labeled, -float(best.fit.rms_mm))):
+            best = res
+    return best
+
+
+def _boot_icp(
+    skel: Skeleton,
+    solver: SolverLike,
+    points: FloatArray,
+    cfg: BootConfig,
+    references: Sequence[FloatArray] = (),
+) -> BootResult | None:
     m = skel.n_markers
     k = points.shape[0]
     need = max(cfg.min_markers, int(np.ceil(cfg.accept_fraction * m)))
@@ -180,12 +348,14 @@ def boot(
     for q_ref in refs:
         q_home = q_ref.copy()
         r = free_root(skel)
-        if r >= 0:
-            # put the reference at the world origin, heading 0 (its own root rotation kept only for tilt)
-            d0 = int(skel.dof_start[r])
-            q_home[d0 + 3 : d0 + 6] = skel.zero_state()[d0 + 3 : d0 + 6]
-            if len(refs) > 1 and q_ref is not refs[0]:
-                q_home[d0 : d0 + 3] = skel.zero_state()[d0 : d0 + 3]
+        if r >= 0 and q_ref is not refs[0]:
+            # a last pose: bring it back to the home position and heading of the root
+            poses = forward(skel, q_ref)
+            home = forward(skel, skel.zero_state())
+            rot_back = home.seg2world_R[0, r] @ poses.seg2world_R[0, r].T
+            rot_back = _yaw_part(rot_back, cfg.up_axis)
+            t_back = home.seg2world_t[0, r] - rot_back @ poses.seg2world_t[0, r]
+            q_home = move_root(skel, q_ref, rot_back, t_back)
         ref = forward(skel, q_home).markers[0]
         c0 = ref.mean(axis=0)
         radius = float(np.sqrt(np.max(np.sum((ref[:, hz] - c0[hz]) ** 2, axis=1)))) + 100.0
@@ -208,29 +378,21 @@ def boot(
     x = forward(skel, q).markers[0]
     labels = np.full(m, -1, dtype=np.int64)
     fit: Any = None
+    searchable = rigid_groups(skel)
     for radius in cfg.refine_radii_mm:
         a = assign(x, np.full(m, radius / 4.0), points, gate=16.0, ratio=0.0)
         labels = a.col
         ok = labels >= 0
         if int(ok.sum()) < 3:
             return None
+        if fit is not None:
+            # limbs far from the reference pose (a T-pose against an arms-down model): search each
+            # unlabeled segment about its joint centre, proximal first
+            _search_unlabeled(skel, fit, points, labels, searchable, cfg.search_tol_mm)
+            ok = labels >= 0
         obs = np.full((m, 3), np.nan)
         obs[ok] = points[labels[ok]]
         fit = solver.fit(obs, q, iterations=cfg.refine_iterations)
         q = np.asarray(fit.q, dtype=np.float64)
         x = np.asarray(fit.model_markers, dtype=np.float64)
-    # final labels at the tightest gate, residual check
-    radius = cfg.refine_radii_mm[-1]
-    a = assign(x, np.full(m, radius / 4.0), points, gate=16.0, ratio=0.0)
-    labels = a.col
-    ok = labels >= 0
-    n_lab = int(ok.sum())
-    if n_lab < need:
-        return None
-    obs = np.full((m, 3), np.nan)
-    obs[ok] = points[labels[ok]]
-    fit = solver.fit(obs, q, iterations=cfg.refine_iterations)
-    rms = float(fit.rms_mm)
-    if not np.isfinite(rms) or rms > cfg.accept_rms_mm:
-        return None
-    return BootResult(labels=labels, fit=fit, cost=cost, n_labeled=n_lab)
+    return _finish(skel, solver, points, q, labels, cfg, searchable, need, cost)

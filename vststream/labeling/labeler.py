@@ -38,7 +38,7 @@ from vststream.kinematics.tree import Skeleton
 from vststream.labeling.assign import CHI2_3_999, assign
 from vststream.labeling.boot import BootConfig, SolverLike, boot, free_root
 from vststream.labeling.predict import Predictor, prediction_sigma
-from vststream.labeling.reacquire import search_segment
+from vststream.labeling.reacquire import rigid_groups, search_segment
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -131,7 +131,7 @@ class _Track:
     booted_once: bool = False
     seg_mask: BoolArray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))  # (S, M)
     has_markers: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (S,)
-    searchable: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (S,) non-Free with markers
+    groups: list[tuple[int, IntArray]] = field(default_factory=list)  # rigid marker groups (reacquire.py)
 
 
 def _base_sigma(skel: Skeleton, floor: float) -> FloatArray:
@@ -186,7 +186,7 @@ class Labeler:
             seg_lost=np.zeros(skel.n_segments, dtype=bool),
             seg_mask=seg_mask,
             has_markers=seg_mask.any(axis=1),
-            searchable=seg_mask.any(axis=1) & (skel.joint_type != 6),
+            groups=rigid_groups(skel),
         )
 
     def replace_subject(self, name: str, skel: Skeleton) -> None:
@@ -452,16 +452,15 @@ class Labeler:
     def _search_lost_segments(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray, taken: BoolArray) -> None:
         cfg = self.config
         skel = t.skel
-        labeled_seg = np.bincount(skel.marker_segment[lab >= 0], minlength=skel.n_segments)
-        min_miss = np.where(t.seg_mask, t.miss[None, :], 10**9).min(axis=1)
-        cand = np.flatnonzero(t.searchable & (labeled_seg == 0) & (min_miss >= cfg.reacq_after_frames))
-        if cand.size == 0 or taken.all():
+        if taken.all():
+            return
+        cand = [(s, sm) for s, sm in t.groups if not (lab[sm] >= 0).any() and int(t.miss[sm].min()) >= cfg.reacq_after_frames]
+        if not cand:
             return
         seg_R = np.asarray(fit.seg2world_R, dtype=np.float64)
         seg_t = np.asarray(fit.seg2world_t, dtype=np.float64)
         model = np.asarray(fit.model_markers, dtype=np.float64)
-        for s in cand:
-            sm = t.seg_markers[int(s)]
+        for s, sm in cand:
             p = int(skel.parent[s])
             centre = skel.pre_t[s].copy() if p < 0 else seg_t[p] + seg_R[p] @ skel.pre_t[s]
             found = search_segment(centre, model[sm], points, ~taken, tol_mm=cfg.rigid_tol_mm)

@@ -19,6 +19,8 @@ import itertools
 import numpy as np
 import numpy.typing as npt
 
+from vststream.kinematics.tree import JointType, Skeleton
+
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
@@ -94,3 +96,102 @@ def search_segment(
         return None  # two different labelings explain the segment equally well: ambiguous
     best_lab = best_set[0][2]
     return np.array([idx[c] if c >= 0 else -1 for c in best_lab], dtype=np.int64)
+
+
+def rigid_groups(skel: Skeleton) -> list[tuple[int, IntArray]]:
+    """The searchable rigid marker groups: (segment, marker indices) for every segment with a
+    Hinge, HardySpicer or Ball joint, its markers joined by those of descendants attached through
+    Dummy joints only (they turn with it about the same joint centre, e.g. pyCGM's LANK on
+    LeftTibialTorsioned). Groups without markers are left out."""
+    n = skel.n_segments
+    owner = np.arange(n)
+    for s in range(n):
+        p = int(skel.parent[s])
+        if p >= 0 and int(skel.joint_type[s]) == JointType.DUMMY:
+            owner[s] = owner[p]
+    out: list[tuple[int, IntArray]] = []
+    for s in range(n):
+        if int(skel.joint_type[s]) in (JointType.DUMMY, JointType.FREE):
+            continue
+        segs = np.flatnonzero(owner == s)
+        mk = np.flatnonzero(np.isin(skel.marker_segment, segs)).astype(np.int64)
+        if mk.size:
+            out.append((s, mk))
+    return out
+
+
+#: Largest cloud the rigid-cluster match searches (its pair table is N²).
+CLUSTER_MAX_POINTS = 400
+#: Bound on the anchor triples tried by one rigid-cluster match.
+CLUSTER_MAX_TRIPLES = 4000
+
+
+def _anchor_triple(model: FloatArray) -> tuple[int, int, int]:
+    k = model.shape[0]
+    best = (0, 1, 2)
+    best_area = -1.0
+    for a, b, c in itertools.combinations(range(k), 3):
+        area = float(np.linalg.norm(np.cross(model[b] - model[a], model[c] - model[a])))
+        if area > best_area:
+            best_area = area
+            best = (a, b, c)
+    return best
+
+
+def cluster_match(
+    model: FloatArray, points: FloatArray, available: BoolArray, *, tol_mm: float, max_results: int = 8
+) -> list[tuple[int, float, IntArray]]:
+    """Rigid-cluster matching of one segment's K ≥ 3 markers (positions in any common frame).
+
+    Anchor triple = the model's widest triangle; every triple of available points whose three
+    distances match it within ``tol_mm`` gives a rigid pose (Kabsch), under which the other
+    markers take their nearest point within ``tol_mm``. Returns up to ``max_results`` distinct
+    labelings as (markers matched, RMS mm, labels (K,) point index or -1), best first.
+    """
+    from vststream.labeling.assign import kabsch
+
+    k = model.shape[0]
+    idx = np.flatnonzero(available)
+    if k < 3 or idx.size < 3 or idx.size > CLUSTER_MAX_POINTS:
+        return []
+    pts = points[idx]
+    a, b, c = _anchor_triple(model)
+    d_ab = float(np.linalg.norm(model[a] - model[b]))
+    d_ac = float(np.linalg.norm(model[a] - model[c]))
+    d_bc = float(np.linalg.norm(model[b] - model[c]))
+    dist = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2)
+    pa, pb = np.nonzero(np.abs(dist - d_ab) < tol_mm)
+    out: list[tuple[int, float, IntArray]] = []
+    seen: set[tuple[int, ...]] = set()
+    tried = 0
+    for i, j in zip(pa.tolist(), pb.tolist(), strict=True):
+        if i == j:
+            continue
+        ks = np.flatnonzero((np.abs(dist[i] - d_ac) < tol_mm) & (np.abs(dist[j] - d_bc) < tol_mm))
+        for kk in ks.tolist():
+            if kk in (i, j):
+                continue
+            tried += 1
+            if tried > CLUSTER_MAX_TRIPLES:
+                break
+            rot, tr = kabsch(model[[a, b, c]], pts[[i, j, kk]])
+            x = model @ rot.T + tr
+            d = np.linalg.norm(x[:, None, :] - pts[None, :, :], axis=2)
+            near = d.argmin(axis=1)
+            ok = d[np.arange(k), near] < tol_mm
+            lab = np.where(ok, near, -1)
+            lab[[a, b, c]] = [i, j, kk]
+            used = lab[lab >= 0]
+            if len(set(used.tolist())) != used.size:
+                continue
+            key = tuple(lab.tolist())
+            if key in seen:
+                continue
+            seen.add(key)
+            sel = lab >= 0
+            rms = float(np.sqrt(np.mean(np.sum((x[sel] - pts[lab[sel]]) ** 2, axis=1))))
+            out.append((int(sel.sum()), rms, np.where(sel, idx[np.maximum(lab, 0)], -1).astype(np.int64)))
+        if tried > CLUSTER_MAX_TRIPLES:
+            break
+    out.sort(key=lambda r: (-r[0], r[1]))
+    return out[:max_results]

@@ -14,7 +14,6 @@ from scipy.linalg import solve_triangular
 
 from vststream.kinematics.forward import Poses, forward
 from vststream.kinematics.jacobian import (
-    ROT_EXP,
     TangentLayout,
     marker_jacobian,
     retract,
@@ -233,4 +232,4 @@ def fit_reference(skel: Skeleton, lay: TangentLayout, k: Constants, observed: Fl
     }
 
 
-__all__ = ["ROT_EXP", "Constants", "cholesky", "fit_reference"]
+__all__ = ["Constants", "cholesky", "fit_reference"]

@@ -10,9 +10,9 @@ analytic Jacobians in exp-map tangent coordinates (``vststream.kinematics.jacobi
   only what the markers leave open; roots get no prior unless ``root_prior``: a root's MEAN is
   a place in the volume, not a statistic of the motion, so an unseen root stays at the warm
   start), plus a pull towards the warm start (``hold_sd_rad``: the expected change per frame,
-  None = off) on the DOFs
-  the seen markers do not determine: an unseen hand stays where it was and relaxes slowly
-  towards the MEAN instead of jumping there, and a seen segment is never biased by it;
+  None = off) on the DOFs the seen markers do not determine: an unseen hand stays where it
+  was and relaxes slowly towards the MEAN instead of jumping there, and a seen segment is
+  never biased by it;
 - optional robust loss (``robust_mm``): Huber on each marker's residual, so one wrong label
   pulls the fit linearly instead of quadratically (off by default: plain least squares);
 - locked DOFs (numbers in ``T``) are held at their values;
@@ -20,9 +20,14 @@ analytic Jacobians in exp-map tangent coordinates (``vststream.kinematics.jacobi
   bounded (``MAX_STEP_RAD``, ``MAX_STEP_MM``);
 - per DOF, a determinacy test on the geometry of the seen markers (the DOF's marginal standard
   deviation for 1 mm of marker noise below ``determined_sd_rad``, or ``determined_sd_rad ·
-  length_scale_mm`` for translations), evaluated at the warm start; a
-  segment with an undetermined DOF, or an occluded parent, or fewer than
-  ``min_markers_per_segment`` of its own markers in view, is flagged occluded.
+  length_scale_mm`` for translations), evaluated at the warm start; a segment with an
+  undetermined DOF, or an occluded parent, or fewer than ``min_markers_per_segment`` of its
+  own markers in view (default 0: the geometry alone decides), is flagged occluded.
+
+Cost per frame on this 2-core VM (demo model, 39 markers, 40 DOF): ≈ 47 µs for the fixed part
+(dispatch, FK, normal equations, determinacy) plus ≈ 21 µs per iteration; see
+``benchmarks/bench_solver.py``. The first ``Solver`` on a machine compiles the kernel (tens of
+seconds, cached on disk afterwards: set ``NUMBA_CACHE_DIR`` where the package is read-only).
 
 ``backend="numba"`` (default) runs one compiled kernel per frame; ``backend="numpy"`` is the
 reference path the tests compare against.

@@ -449,3 +449,59 @@ def test_cold_start_from_the_rigid_root_fit(solver: Solver) -> None:
         res = solver.fit(obs, solver.fit_root_rigid(obs), iterations=30)
         ok += res.rms_mm < 0.5
     assert ok >= 8  # cold starts can end in a local minimum; the labeler re-initialises those
+
+
+def _stack(a: Skeleton, b: Skeleton) -> Skeleton:
+    """Two subjects as one skeleton with two roots."""
+    from dataclasses import replace
+
+    cov = np.zeros((a.n_dof + b.n_dof,) * 2)
+    cov[: a.n_dof, : a.n_dof] = a.covariance
+    cov[a.n_dof :, a.n_dof :] = b.covariance
+    cat = np.concatenate
+    return replace(
+        a, name="Two",
+        segment_names=tuple(f"a:{n}" for n in a.segment_names) + tuple(f"b:{n}" for n in b.segment_names),
+        parent=cat([a.parent, np.where(b.parent >= 0, b.parent + a.n_segments, -1)]),
+        joint_type=cat([a.joint_type, b.joint_type]), joint_names=a.joint_names + b.joint_names,
+        dof_start=cat([a.dof_start, b.dof_start + a.n_dof]), dof_count=cat([a.dof_count, b.dof_count]),
+        pre_R=cat([a.pre_R, b.pre_R]), pre_t=cat([a.pre_t, b.pre_t]), post_R=cat([a.post_R, b.post_R]),
+        post_t=cat([a.post_t, b.post_t]), axes=cat([a.axes, b.axes]), dof_locked=cat([a.dof_locked, b.dof_locked]),
+        dof_lock_value=cat([a.dof_lock_value, b.dof_lock_value]), mean=cat([a.mean, b.mean]), covariance=cov,
+        marker_names=tuple(f"a:{n}" for n in a.marker_names) + tuple(f"b:{n}" for n in b.marker_names),
+        marker_segment=cat([a.marker_segment, b.marker_segment + a.n_segments]),
+        marker_local=cat([a.marker_local, b.marker_local]),
+        marker_covariance=cat([a.marker_covariance, b.marker_covariance]),
+        marker_weight=cat([a.marker_weight, b.marker_weight]), marker_status=a.marker_status + b.marker_status,
+        sticks=cat([a.sticks, b.sticks + a.n_markers]),
+    )
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_two_roots_solve_like_two_subjects(backend: str) -> None:
+    a, b = BODY, _locked_body()
+    two = _stack(a, b)
+    kw = {"max_iterations": 5, "tolerance": 1e-12, "backend": backend}
+    sa, sb, st = Solver(a, **kw), Solver(b, **kw), Solver(two, **kw)  # type: ignore[arg-type]
+    rng = np.random.default_rng(20)
+    qa, qb = _random_pose(a, rng), b.zero_state() + rng.normal(0, 0.3, b.n_dof)
+    oa = forward(a, qa).markers[0] + rng.normal(0, 1.0, (a.n_markers, 3))
+    ob = forward(b, qb).markers[0] + rng.normal(0, 1.0, (b.n_markers, 3))
+    oa[a.marker_index("LFIN")] = np.nan  # one occluded segment in the first subject
+    q0a, q0b = qa + rng.normal(0, 0.05, a.n_dof), qb + rng.normal(0, 0.05, b.n_dof)
+    ra, rb = sa.fit(oa, q0a), sb.fit(ob, q0b)
+    rt = st.fit(np.concatenate([oa, ob]), np.concatenate([q0a, q0b]))
+    # LM damping is shared, so the paths can differ in the last digits only
+    np.testing.assert_allclose(rt.q, np.concatenate([ra.q, rb.q]), atol=1e-6)
+    np.testing.assert_array_equal(rt.occluded, np.concatenate([ra.occluded, rb.occluded]))
+    np.testing.assert_array_equal(rt.dof_determined, np.concatenate([ra.dof_determined, rb.dof_determined]))
+
+
+def test_iterations_zero_returns_the_sanitised_warm_start(solver: Solver) -> None:
+    rng = np.random.default_rng(21)
+    q = _random_pose(BODY, rng)
+    obs = forward(BODY, q).markers[0]
+    res = solver.fit(obs, q, iterations=0)
+    assert res.iterations == 0 and not res.converged
+    np.testing.assert_array_equal(res.q, q)
+    assert res.rms_mm < 1e-9

@@ -542,6 +542,8 @@ def _place_roots(skel: Skeleton, body: BodyFrame, q: FloatArray, root_ch: FloatA
 GROUND_SOFTNESS_MM = 4.0
 #: The pelvis height correction is low-passed (Gaussian, this sd in seconds): no jerks.
 GROUND_SMOOTHING_S = 0.04
+#: Every GROUND_STEP-th cycle sample is posed to find the floor (then interpolated spectrally).
+GROUND_STEP = 4
 
 
 def ground_contact(skel: Skeleton, body: BodyFrame, samples: FloatArray, period_s: float) -> FloatArray:
@@ -554,14 +556,15 @@ def ground_contact(skel: Skeleton, body: BodyFrame, samples: FloatArray, period_
     if legs.size == 0 or not body.free_roots:
         return samples
     n = samples.shape[0]
-    xy = np.zeros((n, 2))
-    q = states_from_channels(skel, body, samples, xy, np.zeros(n))
+    sub = samples[::GROUND_STEP]  # the correction is smooth: a quarter of the samples do
+    m = sub.shape[0]
+    q = states_from_channels(skel, body, sub, np.zeros((m, 2)), np.zeros(m))
     z = forward(skel, q).markers[:, legs, 2]
     zmin = z.min(axis=1, keepdims=True)
     soft = zmin[:, 0] - GROUND_SOFTNESS_MM * np.log(np.exp(-(z - zmin) / GROUND_SOFTNESS_MM).sum(axis=1))
-    k = np.fft.rfftfreq(n, d=1.0 / n)
+    k = np.fft.rfftfreq(m, d=1.0 / m)
     gain = np.exp(-0.5 * (2.0 * math.pi * k * GROUND_SMOOTHING_S / period_s) ** 2)
-    corr = np.fft.irfft(np.fft.rfft(FLOOR_CLEARANCE_MM - soft) * gain, n=n)
+    corr = np.fft.irfft(np.fft.rfft(FLOOR_CLEARANCE_MM - soft) * gain, n=n) * (n / m)
     out = samples.copy()
     out[:, skel.n_dof + 5] += corr
     return out
@@ -796,24 +799,33 @@ def build_plan(
     body: BodyFrame | None = None,
     kick_speed: float = 1.0,
     stride_hz: float | None = None,
+    cache: dict[tuple[int, str, float], FourierSeries] | None = None,
 ) -> MotionPlan:
     """The motion of one subject in a named scenario (``neutral``, ``walk``, ``rom``, ``kicks``,
     ``boot``; ``two`` is ``walk`` with two subjects). ``path`` places the root; ``rng`` draws the
-    sway and the start phase."""
+    sway and the start phase. ``cache`` shares the (deterministic) gait and kick cycles between
+    subjects of the same model."""
     bd = analyse_body(skel) if body is None else body
+    memo: dict[tuple[int, str, float], FourierSeries] = {} if cache is None else cache
     d = skel.n_dof
     u = np.arange(CYCLE_SAMPLES) / CYCLE_SAMPLES
     periodic: FourierSeries | None = None
     if scenario in {"walk", "two"}:
         f = stride_hz if stride_hz is not None else 1.0
-        samples = np.concatenate([_role_samples(skel, bd, _walk_pattern, u), _walk_root(u)], axis=1)
-        periodic = FourierSeries.from_samples(ground_contact(skel, bd, samples, 1.0 / f), 1.0 / f)
+        key = (id(skel), "walk", f)
+        if key not in memo:
+            samples = np.concatenate([_role_samples(skel, bd, _walk_pattern, u), _walk_root(u)], axis=1)
+            memo[key] = FourierSeries.from_samples(ground_contact(skel, bd, samples, 1.0 / f), 1.0 / f)
+        periodic = memo[key]
         sway = MultiSine.random(rng, _sway_amplitude(skel, bd, 1.5, 0.5, 3.0))
         offset = float(rng.uniform(0.0, 1.0 / f))
     elif scenario == "kicks":
-        pattern, root = _kick_pattern(kick_speed)
-        samples = np.concatenate([_role_samples(skel, bd, pattern, u), root(u)], axis=1)
-        periodic = FourierSeries.from_samples(ground_contact(skel, bd, samples, KICK_PERIOD_S), KICK_PERIOD_S)
+        key = (id(skel), "kicks", kick_speed)
+        if key not in memo:
+            pattern, root = _kick_pattern(kick_speed)
+            samples = np.concatenate([_role_samples(skel, bd, pattern, u), root(u)], axis=1)
+            memo[key] = FourierSeries.from_samples(ground_contact(skel, bd, samples, KICK_PERIOD_S), KICK_PERIOD_S)
+        periodic = memo[key]
         sway = MultiSine.random(rng, _sway_amplitude(skel, bd, 1.0, 0.5, 5.0))
         offset = 0.0
     elif scenario == "rom":

@@ -23,7 +23,15 @@ from vststream.geometry.rotations import matrix_to_quat
 from vststream.kinematics.forward import forward
 from vststream.kinematics.tree import Skeleton
 from vststream.sim.markers import BurstOcclusion, SoftTissue, near_ghosts, uniform_ghosts
-from vststream.sim.motion import EllipsePath, MotionPlan, Placement, RootPath, analyse_body, build_plan
+from vststream.sim.motion import (
+    EllipsePath,
+    FourierSeries,
+    MotionPlan,
+    Placement,
+    RootPath,
+    analyse_body,
+    build_plan,
+)
 from vststream.sim.scenarios import SimConfig
 
 FloatArray = npt.NDArray[np.float64]
@@ -31,7 +39,7 @@ IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
 
 #: Frames computed together (one batched forward kinematics per subject).
-BLOCK_FRAMES = 64
+BLOCK_FRAMES = 128
 #: Computed blocks kept for random access.
 BLOCK_CACHE = 2
 #: Stride length as a multiple of hip height (normal adult gait).
@@ -143,13 +151,11 @@ def truth_record(f: SimFrame) -> dict[str, Any]:
     Positions in mm, quaternions (x, y, z, w), q as in the model's joint-state layout."""
     subjects = []
     for si, st in enumerate(f.subjects):
-        quat = matrix_to_quat(st.seg2world_R)
-        segs = {
-            name: {"p": [float(v) for v in st.seg2world_t[k]], "q": [float(v) for v in quat[k]]}
-            for k, name in enumerate(f.segment_names[si])
-        }
-        hidden = [f.marker_names[si][k] for k in np.flatnonzero(~st.visible).tolist()]
-        subjects.append({"name": st.name, "q": [float(v) for v in st.q], "segments": segs, "occluded": hidden})
+        quat = matrix_to_quat(st.seg2world_R).tolist()
+        segs = {name: {"p": p, "q": qq} for name, p, qq in zip(f.segment_names[si], st.seg2world_t.tolist(), quat, strict=True)}
+        names = f.marker_names[si]
+        hidden = [names[k] for k in np.flatnonzero(~st.visible).tolist()]
+        subjects.append({"name": st.name, "q": st.q.tolist(), "segments": segs, "occluded": hidden})
     return {
         "frame": f.frame,
         "t_capture_us": f.t_capture_us,
@@ -284,6 +290,7 @@ class Simulator:
             for k in range(n):
                 paths.append(Placement(base + left * (k - (n - 1) / 2.0) * cfg.subject_spacing_mm, heading))
         plans = []
+        cache: dict[tuple[int, str, float], FourierSeries] = {}
         for k, sk in enumerate(self.skeletons):
             plans.append(
                 build_plan(
@@ -294,6 +301,7 @@ class Simulator:
                     body=bodies[k],
                     kick_speed=cfg.kick_speed,
                     stride_hz=strides[k],
+                    cache=cache,
                 )
             )
         return tuple(plans)

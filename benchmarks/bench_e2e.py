@@ -218,10 +218,28 @@ def _metrics(port: int) -> dict[str, float]:
     body = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10).read().decode()
     out: dict[str, float] = {}
     for line in body.splitlines():
-        if line and not line.startswith("#") and "_bucket" not in line:
+        if line and not line.startswith("#"):
             name, _, v = line.rpartition(" ")
             out[name] = float(v)
     return out
+
+
+def _hist_quantile(m0: dict[str, float], m1: dict[str, float], family: str, q: float) -> float:
+    """q-quantile (upper bucket bound) of a histogram's observations between two scrapes."""
+    prefix = family + '_bucket{le="'
+    rows = []
+    for k, v in m1.items():
+        if k.startswith(prefix):
+            le = k[len(prefix):-2]
+            rows.append((float("inf") if le == "+Inf" else float(le), v - m0.get(k, 0.0)))
+    rows.sort()
+    if not rows or rows[-1][1] <= 0:
+        return float("nan")
+    target = q * rows[-1][1]
+    for le, c in rows:
+        if c >= target:
+            return le
+    return float("inf")
 
 
 def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: argparse.Namespace,
@@ -230,6 +248,7 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
     ws_port = _free_port(socket.SOCK_STREAM)
     env = {k: v for k, v in os.environ.items() if not k.startswith("VSTSTREAM_")}
     env["VSTSTREAM_PIPELINE_PROCESSING"] = args.processing
+    env["VSTSTREAM_PIPELINE_QUEUE_FRAMES"] = str(args.queue_frames)
     daemon = subprocess.Popen(
         [sys.executable, "-m", "vststream", "serve", "--source", f"udp://127.0.0.1:{src_port}",
          "--ws", f"127.0.0.1:{ws_port}", "--log-level", "warning"],
@@ -313,6 +332,9 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
             k: [round(float(np.percentile(np.array(v) / 1000.0, q)), 3) for q in (50, 99)]
             for k, v in res["stages"].items()
         },
+        "loop_lag_ms_p50_p99_bucket": [
+            _hist_quantile(m0, m1, "vststream_loop_lag_us", q) / 1000.0 for q in (0.5, 0.99)
+        ],
         "client_cpu_pct": round(100.0 * res["cpu"] / max(wall, 1e-9), 1),
         "daemon_cpu_pct": round(100.0 * (cpu1 - cpu0) / max(wall, 1e-9), 1),
         "daemon_rss_mb_start_end_max": [round(rss0, 1), round(rss1, 1), round(max(rss_mid or [rss1]), 1)],
@@ -335,6 +357,7 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=10.0, help="measured seconds per scenario")
     ap.add_argument("--soak-seconds", type=float, default=20.0, help="soak duration (the target asks for 300)")
     ap.add_argument("--processing", choices=["thread", "inline"], default="thread")
+    ap.add_argument("--queue-frames", type=int, default=2, help="pipeline.queue_frames of the daemon")
     args = ap.parse_args()
     if args.client_mode:
         asyncio.run(_client_main(args))

@@ -113,6 +113,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "merge_window_us": Key(int, 2000, "frames of different sources this close in capture time are merged", _positive),
         "processing": Key(str, "thread", "label + solve in a worker thread (the loop stays free) or inline",
                           _one_of("thread", "inline")),
+        "queue_frames": Key(int, 2, "frames that may wait for label + solve; beyond it the oldest is dropped",
+                            lambda v: None if 1 <= v <= 1000 else "must be from 1 to 1000"),
         "restart_sources": Key(bool, True, "reopen a source that fails or ends, with a capped backoff"),
     },
     "health": {

@@ -38,6 +38,8 @@ log = logging.getLogger(__name__)
 FORCED_EXIT_STATUS = 1
 #: Most time given to the in-flight frames on shutdown (s).
 DRAIN_TIMEOUT_S = 0.3
+#: Period of the event-loop lag probe (s).
+LOOP_LAG_PERIOD_S = 0.01
 #: GIL switch interval with a processing thread (Python's default is 5 ms, longer than a frame).
 GIL_SWITCH_INTERVAL_S = 0.0005
 
@@ -210,6 +212,7 @@ class Daemon:
             merge_window_us=int(self.cfg.get("pipeline", "merge_window_us")),
             restart_sources=bool(self.cfg.get("pipeline", "restart_sources")),
             processing=str(self.cfg.get("pipeline", "processing")),
+            queue_frames=int(self.cfg.get("pipeline", "queue_frames")),
         )
 
     # -- running ---------------------------------------------------------------------------
@@ -245,7 +248,9 @@ class Daemon:
             self._announce(subjects)
             async with asyncio.TaskGroup() as tg:
                 tasks = pipeline.start(tg)
+                lag = tg.create_task(self._loop_lag_probe(), name="loop-lag")
                 await self.stop_event.wait()
+                lag.cancel()
                 log.info("stopping sources")
                 pipeline.stop_sources()
                 _, pending = await asyncio.wait(tasks, timeout=DRAIN_TIMEOUT_S)
@@ -262,6 +267,17 @@ class Daemon:
                     log.exception("closing publisher %s", type(p).__name__)
         log.info("stopped: %d frames published", pipeline.frames_out)
         return 0
+
+    async def _loop_lag_probe(self) -> None:
+        """How late the event loop wakes a 10 ms timer: the cost of everything else sharing the loop."""
+        self.metrics.declare(
+            "vststream_loop_lag_us", "histogram", "How late the event loop ran a 10 ms timer (µs): loop starvation."
+        )
+        hist = self.metrics.histogram("vststream_loop_lag_us")
+        while True:
+            t0 = time.perf_counter()
+            await asyncio.sleep(LOOP_LAG_PERIOD_S)
+            hist.observe(max(0.0, (time.perf_counter() - t0 - LOOP_LAG_PERIOD_S) * 1e6))
 
     def _announce(self, subjects: Sequence[Subject]) -> None:
         names = ", ".join(s.name for s in subjects)

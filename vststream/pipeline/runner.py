@@ -38,8 +38,10 @@ BACKOFF_FIRST_S = 0.2
 BACKOFF_MAX_S = 5.0
 #: Frames from different sources whose capture times differ by less than this are merged (µs).
 DEFAULT_MERGE_WINDOW_US = 2000
-#: Capacity of the channel in front of each processor (latest wins beyond it).
-PROCESS_CHANNEL_CAPACITY = 1
+#: Default capacity of the channel in front of each processor: frames that wait while one is being
+#: labeled and solved. Beyond it the oldest is dropped (latest wins). 2 absorbs one slow frame (a
+#: re-acquisition) without a drop while keeping the added delay to two frame periods.
+PROCESS_CHANNEL_CAPACITY = 2
 
 
 class Processor(Protocol):
@@ -141,6 +143,7 @@ class Pipeline:
         merge_window_us: int = DEFAULT_MERGE_WINDOW_US,
         restart_sources: bool = True,
         processing: str = "thread",
+        queue_frames: int = PROCESS_CHANNEL_CAPACITY,
     ) -> None:
         if processing not in ("thread", "inline"):
             raise ValueError(f"processing must be 'thread' or 'inline', got {processing!r}")
@@ -160,7 +163,7 @@ class Pipeline:
         for r_i, r in enumerate(self.routes):
             for s in r.sources:
                 self._route_of[s] = r_i
-        self._channels = [LatestChannel[MarkerFrame](PROCESS_CHANNEL_CAPACITY, name=f"route{i}") for i in range(len(self.routes))]
+        self._channels = [LatestChannel[MarkerFrame](queue_frames, name=f"route{i}") for i in range(len(self.routes))]
         self._mergers = [_Merger(len(r.sources), merge_window_us) for r in self.routes]
         #: monotonic time of the last frame from any source (None = none yet).
         self.last_frame_monotonic: float | None = None

@@ -498,3 +498,47 @@ def test_every_scenario_runs_for_real_models(rel: str) -> None:
     if sk.n_markers == 0:
         pytest.skip(f"{rel}: no segments or markers to simulate")
     _check_scenarios(sk)
+
+
+def test_dropped_frames_are_skipped_by_iteration_but_computable() -> None:
+    sim = Simulator(BODY, SimConfig(drop_frames=0.1, seed=5, frames=3000))
+    got = [f.index for f in sim]
+    assert 0.08 < 1 - len(got) / 3000 < 0.12
+    missing = sorted(set(range(3000)) - set(got))
+    assert all(not sim.delivered(i) for i in missing) and all(sim.delivered(i) for i in got[:50])
+    assert sim.frame(missing[0]).index == missing[0]
+    again = Simulator(BODY, SimConfig(drop_frames=0.1, seed=5, frames=3000))
+    assert [f.index for f in again.frames(1000, 1200)] == [i for i in got if 1000 <= i < 1200]
+
+
+def test_more_subjects_walk_in_pairs_inside_the_volume() -> None:
+    sim = Simulator(BODY, SimConfig(scenario="walk", subjects=5, seed=2))
+    t = np.arange(0, 30, 0.1)
+    roots = np.array([forward(BODY, q).seg2world_t[:, 0] for q in sim.joint_states(t)])  # (5, T, 3)
+    assert np.abs(roots[..., 0]).max() < 3500 and np.abs(roots[..., 1]).max() < 2500
+    d = np.linalg.norm(roots[:, None, :, :2] - roots[None, :, :, :2], axis=3)
+    off = ~np.eye(5, dtype=bool)
+    assert d[off].min() > 700.0  # nobody walks through anybody
+
+
+def test_a_ball_root_moves_in_place() -> None:
+    b = SkeletonBuilder("Pendulum")
+    b.add_segment("Top", None, JointType.BALL, pre_position=[0, 0, 1500])
+    b.add_segment("Bob", "Top", JointType.HINGE, pre_position=[0, 0, -500], axis=[0, 1, 0])
+    b.add_marker("T1", "Top", (50, 0, -100))
+    b.add_marker("B1", "Bob", (0, 0, -100))
+    sk = b.build()
+    for scenario in SCENARIOS:
+        sim = Simulator(sk, SimConfig(scenario=scenario, seed=1))
+        q = sim.joint_states(np.arange(0, 20, 0.05))
+        assert all(np.all(np.isfinite(x)) for x in q)
+        assert np.allclose(forward(sk, q[0]).seg2world_t[:, 0], [0, 0, 1500])
+
+
+def test_truth_json_is_one_line() -> None:
+    from vststream.sim import truth_json
+
+    f = Simulator(BODY, SimConfig(ghosts=1)).frame(0)
+    line = truth_json(f)
+    assert line.endswith(b"\n") and line.count(b"\n") == 1
+    assert json.loads(line) == json.loads(json.dumps(truth_record(f)))

@@ -123,3 +123,10 @@ def test_registered_with_url_forms() -> None:
     assert names["sim"] is SimSource
     assert SimSource.URL_FORMS and all(u.startswith("sim://") for u in SimSource.URL_FORMS)
     assert SimSource.DESCRIPTION
+
+
+async def test_dropped_camera_frames_leave_gaps_in_the_frame_numbers() -> None:
+    got, counters, _ = await read_all("sim://?frames=500&realtime=0&drop=0.1&seed=4")
+    numbers = [f.frame for f in got]
+    assert 400 < len(got) < 480 and numbers == sorted(set(numbers)) and numbers[-1] < 500
+    assert counters["dropped"] == 0  # not the source's own drops

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from vststream.sim.models import load_model
 from vststream.sim.scenarios import PRESETS, SCENARIOS, SimConfig, preset
-from vststream.sim.simulator import BLOCK_FRAMES, SimFrame, Simulator, SubjectTruth, truth_record
+from vststream.sim.simulator import BLOCK_FRAMES, SimFrame, Simulator, SubjectTruth, truth_json, truth_record
 
 __all__ = [
     "BLOCK_FRAMES",
@@ -29,5 +29,6 @@ __all__ = [
     "SubjectTruth",
     "load_model",
     "preset",
+    "truth_json",
     "truth_record",
 ]

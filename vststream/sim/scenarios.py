@@ -58,6 +58,8 @@ class SimConfig:
         None = the volume centre facing +X, or anywhere / any heading for ``boot``.
     volume_mm: capture volume (x, y, z) extents; centred on the origin in x and y, z from the floor.
     walk_speed_mm_s: walking speed. kick_speed: kick speed scale (1 = hip ~16 rad/s, knee ~19 rad/s).
+    drop_frames: fraction of frames the camera system never delivers (frame numbers jump);
+        iteration and the sim source skip them, ``Simulator.frame(i)`` still computes them.
     t0_us: capture time of frame 0; first_frame: frame number of frame 0.
     """
 
@@ -85,6 +87,7 @@ class SimConfig:
     volume_mm: tuple[float, float, float] = (8000.0, 6000.0, 2500.0)
     walk_speed_mm_s: float = 1200.0
     kick_speed: float = 1.0
+    drop_frames: float = 0.0
     t0_us: int = 0
     first_frame: int = 0
 
@@ -147,6 +150,8 @@ class SimConfig:
             p.append(f"sim.start_xy_mm: {self.start_xy_mm} must be finite")
         if self.heading_deg is not None:
             finite("heading_deg", self.heading_deg)
+        if finite("drop_frames", self.drop_frames) and not 0.0 <= self.drop_frames <= 0.5:
+            p.append(f"sim.drop_frames: {self.drop_frames} must be in [0, 0.5]")
         if self.first_frame < 0:
             p.append(f"sim.first_frame: {self.first_frame} must be >= 0")
         return p

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+import orjson
 
 from vststream.frames import NO_ID, MarkerFrame, now_us
 from vststream.geometry.rotations import matrix_to_quat
@@ -168,6 +169,12 @@ def truth_record(f: SimFrame) -> dict[str, Any]:
     }
 
 
+def truth_json(f: SimFrame) -> bytes:
+    """``truth_record(f)`` as one JSON line (with the newline), for a ``--truth`` file."""
+    out: bytes = orjson.dumps(truth_record(f)) + b"\n"
+    return out
+
+
 @dataclass(frozen=True, slots=True)
 class _Block:
     t: FloatArray  # (B,) s
@@ -242,6 +249,7 @@ class Simulator:
                 share=cfg.burst_marker_share,
             )
         self._blocks: OrderedDict[int, _Block] = OrderedDict()
+        self._drops: OrderedDict[int, BoolArray] = OrderedDict()
 
     # ---------------------------------------------------------------- placement and motion
 
@@ -254,17 +262,20 @@ class Simulator:
         paths: list[RootPath] = []
         strides: list[float | None] = [None] * n
         if cfg.scenario in {"walk", "two"}:
-            lanes = [(k - (n - 1) / 2.0) * cfg.subject_spacing_mm for k in range(n)]
-            wide = max(abs(v) for v in lanes)
-            a = max(300.0, min(3000.0, vx / 2.0 - PATH_MARGIN_MM - wide))
-            b = max(300.0, min(2000.0, vy / 2.0 - PATH_MARGIN_MM - wide))
+            # pairs walk side by side (lanes ±spacing/2), pairs follow each other round the path
+            groups = (n + 1) // 2
+            half = 0.5 * cfg.subject_spacing_mm if n > 1 else 0.0
+            a = max(300.0, min(3000.0, vx / 2.0 - PATH_MARGIN_MM - half))
+            b = max(300.0, min(2000.0, vy / 2.0 - PATH_MARGIN_MM - half))
+            half = min(half, 0.8 * min(a, b) ** 2 / max(a, b))  # the inner lane must not loop
             direction = 1 if rng.random() < 0.5 else -1
             s0 = float(rng.uniform(0.0, 1.0))
+            perimeter = EllipsePath.create(np.zeros(2), a, b, cfg.walk_speed_mm_s).perimeter_mm
             for k in range(n):
-                path = EllipsePath.create(np.zeros(2), a, b, cfg.walk_speed_mm_s, direction=direction, lane_mm=lanes[k])
-                paths.append(
-                    EllipsePath.create(np.zeros(2), a, b, cfg.walk_speed_mm_s, s0_mm=s0 * path.perimeter_mm, direction=direction, lane_mm=lanes[k])
-                )
+                g, j = divmod(k, 2)
+                lane = 0.0 if (g == groups - 1 and n % 2 == 1) else (half if j == 0 else -half)
+                start = (s0 + g / groups) * perimeter
+                paths.append(EllipsePath.create(np.zeros(2), a, b, cfg.walk_speed_mm_s, s0_mm=start, direction=direction, lane_mm=lane))
                 stride_mm = STRIDE_PER_LEG * bodies[k].leg_length_mm
                 strides[k] = cfg.walk_speed_mm_s / stride_mm if cfg.walk_speed_mm_s > 0 else 1.0
         elif cfg.scenario == "boot" and cfg.start_xy_mm is None:
@@ -426,12 +437,27 @@ class Simulator:
             n_ghosts=g,
         )
 
+    def delivered(self, i: int) -> bool:
+        """False for a frame the simulated camera system drops (``config.drop_frames``)."""
+        p = self.config.drop_frames
+        if p <= 0.0:
+            return True
+        k = i // BLOCK_FRAMES
+        hit = self._drops.get(k)
+        if hit is None:
+            hit = np.random.default_rng([self.config.seed, 6, k + (1 << 40)]).random(BLOCK_FRAMES) >= p
+            self._drops[k] = hit
+            while len(self._drops) > BLOCK_CACHE:
+                self._drops.popitem(last=False)
+        return bool(hit[i % BLOCK_FRAMES])
+
     def frames(self, start: int = 0, stop: int | None = None) -> Iterator[SimFrame]:
-        """Frames start, start + 1, ... up to stop (exclusive; default: the end, or forever)."""
+        """Delivered frames from start up to stop (exclusive; default: the end, or forever)."""
         end = self.config.frames if stop is None else (stop if self.config.frames is None else min(stop, self.config.frames))
         i = start
         while end is None or i < end:
-            yield self.frame(i)
+            if self.delivered(i):
+                yield self.frame(i)
             i += 1
 
     def __iter__(self) -> Iterator[SimFrame]:

@@ -6,7 +6,7 @@ override), ``scenario``, ``rate`` (Hz), ``frames`` (end after N; default endless
 (mm, sd per axis), ``soft_tissue`` (mm), ``occlusion`` (fraction), ``occlusion_mode``
 (``random`` | ``bursty``), ``burst_ms``, ``ghosts``, ``ghosts_near``, ``shuffle``, ``seed``,
 ``subjects``, ``spacing`` (mm), ``heading`` (deg), ``x``/``y`` (mm, where to stand),
-``realtime`` (1 = paced to the rate, the default; 0 = as fast as the reader takes them),
+``drop`` (fraction of frames the simulated camera system drops), ``realtime`` (1 = paced to the rate, the default; 0 = as fast as the reader takes them),
 ``ids`` (1 = send marker ids, as a labeled source would).
 
 Real-time pacing sleeps to absolute deadlines (start + i / rate), so the rate does not drift;
@@ -43,6 +43,7 @@ _FLOAT_KEYS = {
     "heading": "heading_deg",
     "speed": "walk_speed_mm_s",
     "kick_speed": "kick_speed",
+    "drop": "drop_frames",
 }
 _INT_KEYS = {"ghosts": "ghosts", "ghosts_near": "ghosts_near", "seed": "seed", "frames": "frames", "subjects": "subjects"}
 _KNOWN = {*_FLOAT_KEYS, *_INT_KEYS, "model", "preset", "scenario", "occlusion_mode", "shuffle", "realtime", "ids", "x", "y"}
@@ -150,20 +151,19 @@ class SimSource(Source):
         if sim is None or self._closed:
             return None
         cfg = self.config
-        if cfg.frames is not None and self._i >= cfg.frames:
-            return None
+        end = cfg.frames
         if self.realtime:
-            now = time.monotonic()
-            due = math.floor((now - self._t0_mono) * cfg.rate_hz)
-            if due - self._i > MAX_LAG_S * cfg.rate_hz:
-                skip = due - self._i
-                if cfg.frames is not None:
-                    skip = min(skip, cfg.frames - self._i)
+            due = math.floor((time.monotonic() - self._t0_mono) * cfg.rate_hz)
+            if due - self._i > MAX_LAG_S * cfg.rate_hz:  # the reader fell behind: skip, count
+                skip = due - self._i if end is None else min(due - self._i, max(end - self._i, 0))
                 self.counters.dropped += skip
                 self._i += skip
-                if cfg.frames is not None and self._i >= cfg.frames:
-                    return None
-            delay = self._t0_mono + self._i / cfg.rate_hz - now
+        while (end is None or self._i < end) and not sim.delivered(self._i):
+            self._i += 1  # the simulated camera system dropped it
+        if end is not None and self._i >= end:
+            return None
+        if self.realtime:
+            delay = self._t0_mono + self._i / cfg.rate_hz - time.monotonic()
             if delay > 0:
                 await asyncio.sleep(delay)
         else:

@@ -542,3 +542,13 @@ def test_truth_json_is_one_line() -> None:
     line = truth_json(f)
     assert line.endswith(b"\n") and line.count(b"\n") == 1
     assert json.loads(line) == json.loads(json.dumps(truth_record(f)))
+
+
+def test_more_points_than_a_frame_may_carry_is_a_config_error() -> None:
+    b = SkeletonBuilder("Dense")
+    b.add_segment("Root", None, JointType.FREE)
+    for k in range(150):
+        b.add_marker(f"M{k}", "Root", (k, 0, 0))
+    with pytest.raises(ConfigError) as ei:
+        Simulator(b.build(), SimConfig(subjects=16, ghosts=1000, ghosts_near=1000, scenario="neutral"))
+    assert "MAX_POINTS" in str(ei.value)

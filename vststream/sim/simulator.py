@@ -19,7 +19,8 @@ import numpy as np
 import numpy.typing as npt
 import orjson
 
-from vststream.frames import NO_ID, MarkerFrame, now_us
+from vststream.errors import ConfigError
+from vststream.frames import MAX_POINTS, NO_ID, MarkerFrame, now_us
 from vststream.geometry.rotations import matrix_to_quat
 from vststream.kinematics.forward import forward
 from vststream.kinematics.tree import Skeleton
@@ -230,6 +231,11 @@ class Simulator:
         self.marker_segment = np.concatenate(
             [s.marker_segment + self._sg_off[k] for k, s in enumerate(self.skeletons)] or [np.zeros(0, np.int64)]
         )
+        worst = self.n_markers_total + cfg.ghosts + cfg.ghosts_near
+        if worst > MAX_POINTS:
+            raise ConfigError(
+                [f"sim: {self.n_markers_total} markers + {cfg.ghosts + cfg.ghosts_near} ghosts per frame is over MAX_POINTS ({MAX_POINTS})"]
+            )
         self.plans: tuple[MotionPlan, ...] = self._make_plans()
         self._sta = (
             SoftTissue.create(np.random.default_rng([cfg.seed, 3]), self.marker_segment, cfg.soft_tissue_mm)

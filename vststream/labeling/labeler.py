@@ -132,6 +132,7 @@ class _Track:
     seg_mask: BoolArray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))  # (S, M)
     has_markers: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (S,)
     groups: list[tuple[int, IntArray]] = field(default_factory=list)  # rigid marker groups (reacquire.py)
+    dof_segment: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (D,) owning segment
 
 
 def _base_sigma(skel: Skeleton, floor: float) -> FloatArray:
@@ -187,6 +188,7 @@ class Labeler:
             seg_mask=seg_mask,
             has_markers=seg_mask.any(axis=1),
             groups=rigid_groups(skel),
+            dof_segment=np.repeat(np.arange(skel.n_segments), skel.dof_count).astype(np.int64),
         )
 
     def replace_subject(self, name: str, skel: Skeleton) -> None:
@@ -260,7 +262,9 @@ class Labeler:
         rows_s: list[int] = []
         rows_m: list[IntArray] = []
         for i in tracked:
-            free_m = np.flatnonzero(labels[i] < 0)
+            # markers unseen for a while are re-acquired in round 2 / the group search, never with
+            # a wide round-1 gate (that is where a ghost next to a hidden segment gets taken)
+            free_m = np.flatnonzero((labels[i] < 0) & (self.tracks[i].miss < cfg.reacq_after_frames))
             rows_s.append(i)
             rows_m.append(free_m)
         amb1: dict[int, BoolArray] = {i: np.zeros(self.tracks[i].skel.n_markers, dtype=bool) for i in tracked}
@@ -343,7 +347,8 @@ class Labeler:
                 else:
                     labels[i][m] = col
                 o += m.size
-        # ---- segment re-acquisition: lost segments searched about their joint centres
+        # ---- segment re-acquisition: groups lost at the start of the frame are searched about their
+        # joint centres (pose-independent, rigid); round-2 labels stand only when the search finds nothing
         if tracked and n:
             taken = claimed2.copy()
             for i in tracked:
@@ -440,6 +445,7 @@ class Labeler:
             s = int(t.skel.marker_segment[mk])
             others = [int(o) for o in t.seg_markers[s] if o != mk and lab[o] >= 0]
             if not others:
+                lab[mk] = -1  # nothing to check it against: the group search decides
                 continue
             p = points[lab[mk]]
             errs = [
@@ -452,23 +458,24 @@ class Labeler:
     def _search_lost_segments(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray, taken: BoolArray) -> None:
         cfg = self.config
         skel = t.skel
-        if taken.all():
-            return
-        cand = [(s, sm) for s, sm in t.groups if not (lab[sm] >= 0).any() and int(t.miss[sm].min()) >= cfg.reacq_after_frames]
+        cand = [(s, sm) for s, sm in t.groups if int(t.miss[sm].min()) >= cfg.reacq_after_frames]
         if not cand:
             return
         seg_R = np.asarray(fit.seg2world_R, dtype=np.float64)
         seg_t = np.asarray(fit.seg2world_t, dtype=np.float64)
         model = np.asarray(fit.model_markers, dtype=np.float64)
         for s, sm in cand:
+            had = lab[sm].copy()
+            avail = ~taken
+            avail[had[had >= 0]] = True  # the round-2 picks of this group compete in the search
             p = int(skel.parent[s])
             centre = skel.pre_t[s].copy() if p < 0 else seg_t[p] + seg_R[p] @ skel.pre_t[s]
-            found = search_segment(centre, model[sm], points, ~taken, tol_mm=cfg.rigid_tol_mm)
+            found = search_segment(centre, model[sm], points, avail, tol_mm=cfg.rigid_tol_mm)
             if found is None:
                 continue
-            ok = found >= 0
-            lab[sm[ok]] = found[ok]
-            taken[found[ok]] = True
+            taken[had[had >= 0]] = False
+            lab[sm] = found
+            taken[found[found >= 0]] = True
             self.stats["segment_searches_found"] += 1
 
     def _fit_labels(self, t: _Track, lab: IntArray, points: FloatArray, q0: FloatArray, iterations: int) -> Any:
@@ -495,7 +502,11 @@ class Labeler:
         q = np.asarray(fit.q, dtype=np.float64)
         x = np.asarray(fit.model_markers, dtype=np.float64)
         if np.isfinite(q).all() and np.isfinite(x).all():
-            t.predictor.update(q, x, gap=gap)
+            # segments with no labeled marker of their own: no measured velocity (held, not extrapolated)
+            seg_seen = np.bincount(t.skel.marker_segment[lm], minlength=t.skel.n_segments) > 0
+            frozen_seg = t.has_markers & ~seg_seen
+            t.predictor.update(q, x, gap=gap, frozen_dofs=frozen_seg[t.dof_segment],
+                               frozen_markers=frozen_seg[t.skel.marker_segment])
             t.fit = fit
 
     def _try_boot(

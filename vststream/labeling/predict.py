@@ -22,6 +22,7 @@ from vststream.kinematics.tree import JointType, Skeleton
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
 
 #: A rotation step larger than this between two frames is not extrapolated (rad).
 MAX_ROT_STEP_RAD = 0.5
@@ -58,8 +59,14 @@ class Predictor:
         self.markers = markers.copy()
         self.markers_prev = markers.copy()
 
-    def update(self, q: FloatArray, markers: FloatArray, *, gap: int = 1) -> None:
-        """Record the fit of this frame. A gap > 1 rescales the stored velocity to one frame."""
+    def update(
+        self, q: FloatArray, markers: FloatArray, *, gap: int = 1, frozen_dofs: BoolArray | None = None,
+        frozen_markers: BoolArray | None = None,
+    ) -> None:
+        """Record the fit of this frame. A gap > 1 rescales the stored velocity to one frame.
+
+        frozen_dofs / frozen_markers: entries not measured this frame (segments without labeled
+        markers): their velocity is set to zero, never extrapolated from what the prior did."""
         if self.q is None or self.markers is None or gap > MAX_GAP_FRAMES:
             self.reset(q, markers)
             return
@@ -72,6 +79,12 @@ class Predictor:
             self.markers_prev = markers - (markers - self.markers) / g
         self.q = q.copy()
         self.markers = markers.copy()
+        if frozen_dofs is not None and frozen_dofs.any():
+            self.q_prev = self.q_prev.copy()
+            self.q_prev[frozen_dofs] = self.q[frozen_dofs]
+        if frozen_markers is not None and frozen_markers.any():
+            self.markers_prev = self.markers_prev.copy()
+            self.markers_prev[frozen_markers] = self.markers[frozen_markers]
 
     def predict(self, gap: int = 1) -> Prediction:
         if self.q is None or self.q_prev is None or self.markers is None or self.markers_prev is None:

@@ -90,6 +90,7 @@ class FrameProcessor:
         self._errors = 0
         self._frames = 0
         self._static: list[dict[str, Any]] = []
+        self._last_labels: list[IntArray] = [np.full(s.n_markers, -1, dtype=np.int64) for _, s in subs]
         self._rebuild_static()
 
     # -- public API -----------------------------------------------------------------------
@@ -106,11 +107,17 @@ class FrameProcessor:
         out["subjects_tracking"] = sum(1 for t in self._labeler.tracks if t.status == 1)
         return out
 
+    @property
+    def last_labels(self) -> list[IntArray]:
+        """Per subject, (M,) the index into the last frame's points given to each marker (-1 none)."""
+        return [a.copy() for a in self._last_labels]
+
     def replace_subject(self, name: str, skel: Skeleton) -> None:
         """Swap the model of subject ``name`` (calibration); it boots again on the new model."""
         self._labeler.replace_subject(name, skel)
         self._skeletons = [(n, skel if n == name else s) for n, s in self._skeletons]
         self._id_cache = (None, [])
+        self._last_labels = [np.full(s.n_markers, -1, dtype=np.int64) for _, s in self._skeletons]
         self._rebuild_static()
 
     def process(self, frame: MarkerFrame) -> PoseFrame:
@@ -124,6 +131,7 @@ class FrameProcessor:
             forced = self._forced(frame, pts.shape[0])
             res = self._labeler.step(pts, frame=int(frame.frame), forced=forced)
             subjects = tuple(self._subject_pose(i, res, pts) for i in range(len(self._skeletons)))
+            self._last_labels = [r.labels for r in res.subjects]
             unl = pts[~res.claimed & finite]
             latency["label"] = res.label_ns // 1000
             latency["solve"] = res.solve_ns // 1000
@@ -132,6 +140,7 @@ class FrameProcessor:
             if self._errors <= 5 or self._errors % 1000 == 0:
                 log.exception("frame %s: labeling failed (%d failures so far)", frame.frame, self._errors)
             subjects = tuple(self._fallback_pose(i) for i in range(len(self._skeletons)))
+            self._last_labels = [np.full(s.n_markers, -1, dtype=np.int64) for _, s in self._skeletons]
             unl = np.zeros((0, 3))
             latency.setdefault("label", 0)
             latency.setdefault("solve", 0)

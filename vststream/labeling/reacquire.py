@@ -27,6 +27,9 @@ BoolArray = npt.NDArray[np.bool_]
 
 #: Bound on the labelings tried per segment (product of candidate counts).
 MAX_COMBINATIONS = 2000
+#: Of two rigidly consistent labelings, the best is taken only when its distance to the
+#: prediction is below this fraction of the second's.
+DISTINCT_RATIO = 0.6
 #: Bound on shell candidates kept per marker (nearest to the prediction first).
 MAX_CANDIDATES = 6
 
@@ -91,9 +94,11 @@ def search_segment(
     if not found:
         return None
     top = max(f[0] for f in found)
-    best_set = [f for f in found if f[0] == top]
-    if len({f[2] for f in best_set}) > 1:
-        return None  # two different labelings explain the segment equally well: ambiguous
+    best_set = sorted((f for f in found if f[0] == top), key=lambda f: f[1])
+    if len(best_set) > 1 and best_set[0][1] > DISTINCT_RATIO * best_set[1][1]:
+        # two labelings (a symmetric head turned round, two wrist markers swapped) fit the
+        # segment's shape equally well and the prediction does not tell them apart: ambiguous
+        return None
     best_lab = best_set[0][2]
     return np.array([idx[c] if c >= 0 else -1 for c in best_lab], dtype=np.int64)
 

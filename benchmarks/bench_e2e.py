@@ -356,7 +356,7 @@ def main() -> int:
     ap.add_argument("--only", action="append", choices=["240x1", "1000x10", "240x200", "soak", "stall"])
     ap.add_argument("--seconds", type=float, default=10.0, help="measured seconds per scenario")
     ap.add_argument("--soak-seconds", type=float, default=20.0, help="soak duration (the target asks for 300)")
-    ap.add_argument("--processing", choices=["thread", "inline"], default="thread")
+    ap.add_argument("--processing", choices=["thread", "process", "inline"], default="thread")
     ap.add_argument("--queue-frames", type=int, default=2, help="pipeline.queue_frames of the daemon")
     args = ap.parse_args()
     if args.client_mode:

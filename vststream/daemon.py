@@ -25,6 +25,7 @@ from vststream.errors import ConfigError, VstStreamError
 from vststream.kinematics.tree import Skeleton
 from vststream.metrics import Registry
 from vststream.pipeline.runner import Pipeline, Processor, Route, SourceSlot
+from vststream.pipeline.worker import RemoteProcessor
 from vststream.publishers.base import Publisher, SubjectTopology
 from vststream.publishers.recorder import RecordPublisher, RecordSettings
 from vststream.publishers.udp import UdpPublisher, UdpSettings
@@ -123,6 +124,7 @@ class Daemon:
         self.recorder: RecordPublisher | None = None
         self.publishers: list[Publisher] = []
         self._started = time.monotonic()
+        self._remotes: list[RemoteProcessor] = []
 
     # -- health ----------------------------------------------------------------------------
 
@@ -199,19 +201,26 @@ class Daemon:
             )
             self.publishers.append(self.recorder)
 
+    def _processor(self, subjects: Sequence[Subject]) -> Processor:
+        if self.cfg.get("pipeline", "processing") == "process":
+            remote = RemoteProcessor(self.processor_factory, list(subjects))
+            self._remotes.append(remote)
+            return remote
+        return self.processor_factory(subjects)
+
     def _build_pipeline(self, subjects: Sequence[Subject]) -> Pipeline:
         urls: list[str] = list(self.cfg.get("", "sources"))
         slots = [SourceSlot(url=u, factory=self.source_factory(u)) for u in urls]
         if self.cfg.get("pipeline", "merge") == "per-subject":
-            routes = [Route(sources=(i,), processor=self.processor_factory([s])) for i, s in enumerate(subjects)]
+            routes = [Route(sources=(i,), processor=self._processor([s])) for i, s in enumerate(subjects)]
         else:
-            routes = [Route(sources=tuple(range(len(slots))), processor=self.processor_factory(subjects))]
+            routes = [Route(sources=tuple(range(len(slots))), processor=self._processor(subjects))]
         taps = [self.recorder.record_raw] if self.recorder is not None and self.recorder.settings.raw else []
         return Pipeline(
             sources=slots, routes=routes, publishers=self.publishers, metrics=self.metrics, raw_taps=taps,
             merge_window_us=int(self.cfg.get("pipeline", "merge_window_us")),
             restart_sources=bool(self.cfg.get("pipeline", "restart_sources")),
-            processing=str(self.cfg.get("pipeline", "processing")),
+            processing="inline" if self.cfg.get("pipeline", "processing") == "inline" else "thread",
             queue_frames=int(self.cfg.get("pipeline", "queue_frames")),
         )
 
@@ -231,7 +240,7 @@ class Daemon:
 
     async def _run(self) -> int:
         subjects = load_subjects(self.cfg.get("", "models"))
-        if self.cfg.get("pipeline", "processing") == "thread":
+        if self.cfg.get("pipeline", "processing") != "inline":
             # the solver thread holds the GIL in its Python parts: hand it back to the loop often
             sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         self._build_publishers(subjects)
@@ -260,6 +269,8 @@ class Daemon:
             if self.pipeline is not None:
                 await pipeline.close_sources()
                 pipeline.shutdown_executors()
+            for remote in self._remotes:
+                await asyncio.to_thread(remote.close)
             for p in reversed(opened):
                 try:
                     await p.aclose()

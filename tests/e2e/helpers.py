@@ -122,3 +122,23 @@ class DaemonProcess:
             self.proc.kill()
             out, _ = self.proc.communicate()
         return self.proc.returncode, out or ""
+
+
+def echo_factory(skel: Skeleton) -> EchoProcessor:
+    """Picklable factory of an EchoProcessor (for processing in a child process)."""
+    return EchoProcessor(skel)
+
+
+class FailingProcessor(EchoProcessor):
+    """Raises on odd frames, dies (exits the process) on frame 13."""
+
+    def process(self, frame: MarkerFrame) -> PoseFrame:
+        if frame.frame == 13:
+            os._exit(3)
+        if frame.frame % 2:
+            raise ValueError(f"odd frame {frame.frame}")
+        return super().process(frame)
+
+
+def failing_factory(skel: Skeleton) -> FailingProcessor:
+    return FailingProcessor(skel)

@@ -231,3 +231,23 @@ async def test_dropped_notice_for_rate_all_only() -> None:
             assert pub.metrics.get("vststream_ws_client_dropped_total") == 4
     finally:
         await pub.aclose()
+
+
+async def test_client_that_never_answers_pings_is_dropped() -> None:
+    pub = await _publisher(ping_interval_s=0.2, ping_timeout_s=0.2)
+    try:
+        async with connect(pub.url, compression=None, ping_interval=None, close_timeout=0.5) as mute, \
+                connect(pub.url, compression=None) as alive:
+            await _recv(mute)
+            await _recv(alive)
+            await _wait_clients(pub, 2)
+            mute.transport.pause_reading()  # no pong will ever come back
+            for _ in range(100):
+                if pub.client_count == 1:
+                    break
+                pub.publish(pose_frame(SKEL, 1))
+                await _recv(alive)
+                await asyncio.sleep(0.05)
+            assert pub.client_count == 1
+    finally:
+        await pub.aclose()

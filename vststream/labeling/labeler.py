@@ -133,6 +133,7 @@ class _Track:
     has_markers: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (S,)
     groups: list[tuple[int, IntArray]] = field(default_factory=list)  # rigid marker groups (reacquire.py)
     dof_segment: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (D,) owning segment
+    group_mask: BoolArray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))  # (G, M)
 
 
 def _base_sigma(skel: Skeleton, floor: float) -> FloatArray:
@@ -175,6 +176,10 @@ class Labeler:
         seg_markers = [np.flatnonzero(skel.marker_segment == s).astype(np.int64) for s in range(skel.n_segments)]
         m = skel.n_markers
         seg_mask = skel.marker_segment[None, :] == np.arange(skel.n_segments)[:, None]
+        groups = rigid_groups(skel)
+        group_mask = np.zeros((len(groups), m), dtype=bool)
+        for g, (_, gm) in enumerate(groups):
+            group_mask[g, gm] = True
         return _Track(
             name=name,
             skel=skel,
@@ -187,7 +192,8 @@ class Labeler:
             seg_lost=np.zeros(skel.n_segments, dtype=bool),
             seg_mask=seg_mask,
             has_markers=seg_mask.any(axis=1),
-            groups=rigid_groups(skel),
+            groups=groups,
+            group_mask=group_mask,
             dof_segment=np.repeat(np.arange(skel.n_segments), skel.dof_count).astype(np.int64),
         )
 
@@ -458,9 +464,13 @@ class Labeler:
     def _search_lost_segments(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray, taken: BoolArray) -> None:
         cfg = self.config
         skel = t.skel
-        cand = [(s, sm) for s, sm in t.groups if int(t.miss[sm].min()) >= cfg.reacq_after_frames]
-        if not cand:
+        if not t.groups:
             return
+        gmin = np.where(t.group_mask, t.miss[None, :], 10**9).min(axis=1)
+        lost = np.flatnonzero(gmin >= cfg.reacq_after_frames)
+        if lost.size == 0:
+            return
+        cand = [t.groups[int(g)] for g in lost]
         seg_R = np.asarray(fit.seg2world_R, dtype=np.float64)
         seg_t = np.asarray(fit.seg2world_t, dtype=np.float64)
         model = np.asarray(fit.model_markers, dtype=np.float64)

@@ -47,6 +47,7 @@ class Predictor:
             if int(skel.joint_type[s]) in (JointType.BALL, JointType.FREE):
                 rot_idx.append(int(skel.dof_start[s]))
         self._rot_start = np.asarray(rot_idx, dtype=np.int64)
+        self._rot_idx = (self._rot_start[:, None] + np.arange(3)[None, :]).astype(np.int64)  # (J, 3)
         self.q: FloatArray | None = None
         self.q_prev: FloatArray | None = None
         self.markers: FloatArray | None = None
@@ -91,9 +92,10 @@ class Predictor:
             raise RuntimeError("predict() before the first update")
         g = float(min(max(gap, 0), MAX_GAP_FRAMES)) * self.alpha
         dq = self.q - self.q_prev
-        for d0 in self._rot_start:
-            if float(np.abs(dq[d0 : d0 + 3]).max()) > MAX_ROT_STEP_RAD:
-                dq[d0 : d0 + 3] = 0.0
+        if self._rot_idx.size:
+            trip = np.abs(dq[self._rot_idx]).max(axis=1) > MAX_ROT_STEP_RAD
+            if trip.any():
+                dq[self._rot_idx[trip].reshape(-1)] = 0.0
         q = self.q + g * dq
         q[self.skel.dof_locked] = self.skel.dof_lock_value[self.skel.dof_locked]
         markers = self.markers + g * (self.markers - self.markers_prev)

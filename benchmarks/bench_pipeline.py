@@ -1,0 +1,92 @@
+"""Label + solve speed of ``FrameProcessor`` on one core: frames/s, p50/p99 per stage.
+
+    python benchmarks/bench_pipeline.py                 # demo model, 1 / 2 / 4 subjects (~40/80/160 markers)
+    python benchmarks/bench_pipeline.py --frames 5000
+
+Frames come from the simulator's target scenario (1 mm noise, 10 % bursty occlusion, 5 ghosts per
+frame, walking at 240 Hz; ``two`` for several subjects), generated before timing. The first
+``--warmup`` frames (boot, numba compile) are not timed. Per frame the processor's own stage times
+(``latency_us['label']``, ``latency_us['solve']``, ``time.perf_counter_ns``) and the wall time of
+``process()`` (everything: prediction, both rounds, fits, PoseFrame packing) are recorded; the
+figures are medians over ``--repeats`` runs of the whole sequence (the machine is shared).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from vststream.kinematics import compile as compile_model
+from vststream.labeling.processor import FrameProcessor
+from vststream.sim import Simulator, preset
+from vststream.template import load_demo
+
+
+def _frames(n_subjects: int, frames: int, seed: int) -> list:
+    skel = compile_model(load_demo())
+    if n_subjects == 1:
+        cfg = preset("target", frames=frames, seed=seed)
+    else:
+        cfg = preset("stress-two", frames=frames, seed=seed, subjects=n_subjects, subject_spacing_mm=1200.0)
+    sim = Simulator(skel, cfg)
+    first = sim.frame(0)
+    return [skel, list(first.subject_names), [sim.frame(i).to_marker_frame() for i in range(frames)]]
+
+
+def bench(n_subjects: int, frames: int, warmup: int, repeats: int, seed: int) -> dict[str, float]:
+    skel, names, mfs = _frames(n_subjects, frames + warmup, seed)
+    runs = []
+    for _ in range(repeats):
+        proc = FrameProcessor([(n, skel) for n in names], rate_hz=240.0)
+        for f in mfs[:warmup]:
+            proc.process(f)
+        wall = np.empty(frames)
+        lab = np.empty(frames)
+        sol = np.empty(frames)
+        for i, f in enumerate(mfs[warmup:]):
+            t0 = time.perf_counter_ns()
+            pf = proc.process(f)
+            wall[i] = (time.perf_counter_ns() - t0) / 1000.0
+            lab[i] = pf.latency_us["label"]
+            sol[i] = pf.latency_us["solve"]
+        tracking = proc.stats["subjects_tracking"]
+        runs.append({
+            "fps": frames / (wall.sum() / 1e6),
+            "wall_p50": float(np.percentile(wall, 50)), "wall_p99": float(np.percentile(wall, 99)),
+            "label_p50": float(np.percentile(lab, 50)), "label_p99": float(np.percentile(lab, 99)),
+            "solve_p50": float(np.percentile(sol, 50)), "solve_p99": float(np.percentile(sol, 99)),
+            "tracking": float(tracking),
+        })
+    out = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
+    out["markers"] = float(skel.n_markers * len(names))
+    out["subjects"] = float(len(names))
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=3000)
+    ap.add_argument("--warmup", type=int, default=240)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--subjects", default="1,2,4")
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args()
+    print(f"cpu count {os.cpu_count()}, load average {os.getloadavg()[0]:.2f}, frames {args.frames} x {args.repeats} repeats")
+    print("subjects markers | frames/s | process() p50/p99 us | label p50/p99 us | solve p50/p99 us | tracking")
+    for ns in (int(x) for x in args.subjects.split(",")):
+        r = bench(ns, args.frames, args.warmup, args.repeats, args.seed)
+        print(f"{int(r['subjects']):8d} {int(r['markers']):7d} | {r['fps']:8.0f} | {r['wall_p50']:7.0f} / {r['wall_p99']:6.0f}"
+              f" | {r['label_p50']:6.0f} / {r['label_p99']:6.0f} | {r['solve_p50']:6.0f} / {r['solve_p99']:6.0f}"
+              f" | {int(r['tracking'])}/{int(r['subjects'])}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

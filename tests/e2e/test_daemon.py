@@ -142,9 +142,9 @@ async def test_garbage_and_oversized_messages(live: tuple[DaemonProcess, int]) -
 
 
 async def test_many_connections(live: tuple[DaemonProcess, int]) -> None:
-    """One client opens 500 connections (bounded in number and time); the daemon stays up."""
+    """One client opens 1 000 connections (bounded in number and time); the daemon stays up."""
     d, _ = live
-    n = 500
+    n = 1000
     sem = asyncio.Semaphore(50)
     opened: list[object] = []
 
@@ -154,11 +154,11 @@ async def test_many_connections(live: tuple[DaemonProcess, int]) -> None:
             opened.append(ws)
             ws.transport.pause_reading()  # and never read: the server must cope
 
-    results = await asyncio.wait_for(asyncio.gather(*(one() for _ in range(n)), return_exceptions=True), 90)
+    results = await asyncio.wait_for(asyncio.gather(*(one() for _ in range(n)), return_exceptions=True), 120)
     failures = [r for r in results if isinstance(r, BaseException)]
-    assert len(opened) + len(failures) == n and len(opened) >= n // 2, failures[:3]
+    assert not failures and len(opened) == n, failures[:3]
     status, body = await asyncio.to_thread(http_get, d.ws_port, "/metrics")
-    assert status == 200 and metric(body, "vststream_ws_clients") >= len(opened) * 0.5
+    assert status == 200 and metric(body, "vststream_ws_connections_total") >= n
     # a well-behaved client is served while the others hang around
     got = await frames_from(_auth(d), 30)
     assert got == sorted(got)

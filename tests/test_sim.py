@@ -552,3 +552,43 @@ def test_more_points_than_a_frame_may_carry_is_a_config_error() -> None:
     with pytest.raises(ConfigError) as ei:
         Simulator(b.build(), SimConfig(subjects=16, ghosts=1000, ghosts_near=1000, scenario="neutral"))
     assert "MAX_POINTS" in str(ei.value)
+
+
+def test_persistent_near_ghosts_follow_a_marker_then_move_on() -> None:
+    cfg = SimConfig(scenario="walk", ghosts=0, ghosts_near=2, ghost_persist_ms=200.0, occlusion=0.2, noise_mm=0.5, seed=6, frames=960)
+    sim = Simulator(BODY, cfg)
+    hosts: list[list[int]] = [[], []]
+    for f in sim:
+        st = f.subjects[0]
+        g = f.points[f.point_marker < 0]
+        assert g.shape == (2, 3) and f.n_ghosts == 2
+        d = np.linalg.norm(g[:, None, :] - st.markers[None], axis=2)  # no skin motion here
+        for k in range(2):
+            assert 10.0 - 1e-6 <= d[k].min() <= 30.0 + 1e-6
+    # each ghost's host marker and its offset in the host segment's frame hold for an epoch
+    occ = sim._persistent
+    assert occ is not None
+    t = np.arange(960) / 240.0
+    seen = np.array([sim.frame(i).subjects[0].markers for i in range(960)])
+    rs = np.array([sim.frame(i).subjects[0].seg2world_R for i in range(960)])[:, BODY.marker_segment]
+    pos = occ(t, seen, rs)
+    epochs = np.floor((t[:, None] + occ.phase_s[None]) / 0.2).astype(int)
+    for k in range(2):
+        for e in np.unique(epochs[:, k]):
+            rows = np.flatnonzero(epochs[:, k] == e)
+            m = int(np.argmin(np.linalg.norm(pos[rows[0], k] - seen[rows[0]], axis=1)))
+            local = np.einsum("tji,tj->ti", rs[rows, m], pos[rows, k] - seen[rows, m])
+            assert np.ptp(local, axis=0).max() < 1e-6
+            hosts[k].append(m)
+        assert len(set(hosts[k])) > 3  # it moves on to other markers
+    # random access agrees
+    other = Simulator(BODY, cfg)
+    np.testing.assert_array_equal(other.frame(700).points, sim.frame(700).points)
+
+
+def test_static_reflections_stay_put() -> None:
+    sim = Simulator(BODY, SimConfig(reflections=3, ghosts=0, noise_mm=0.5, seed=2))
+    first = np.sort(sim.frame(0).points[sim.frame(0).point_marker < 0], axis=0)
+    later = np.sort(sim.frame(1000).points[sim.frame(1000).point_marker < 0], axis=0)
+    assert first.shape == (3, 3)
+    assert np.abs(first - later).max() < 5.0

@@ -242,3 +242,59 @@ def near_ghosts(
     n = np.where(n < 1e-12, 1.0, n)
     out: FloatArray = base + d / n * r[:, :, None]
     return out
+
+
+class PersistentNearGhosts:
+    """Ghosts that stay with one marker for ``persist_s`` (a reflection or a false ray crossing
+    that follows it), at a fixed offset of ``distance_mm`` in the marker's segment frame, then
+    jump to another marker. Each of the ``count`` ghosts has its own phase; what ghost g does in
+    epoch e depends only on (seed, g, e), so frames agree in any order. A ghost keeps following
+    its marker while the marker is hidden (the nastiest case for a labeler)."""
+
+    def __init__(self, seed: int, count: int, n_markers: int, persist_s: float, distance_mm: tuple[float, float]) -> None:
+        self.seed = int(seed)
+        self.count = int(count)
+        self.n_markers = int(n_markers)
+        self.persist_s = float(persist_s)
+        self.distance_mm = distance_mm
+        self.phase_s = np.random.default_rng([self.seed, 7]).uniform(0.0, self.persist_s, size=self.count)
+        self._cache: OrderedDict[tuple[int, int], tuple[int, FloatArray]] = OrderedDict()
+
+    def _epoch(self, g: int, e: int) -> tuple[int, FloatArray]:
+        hit = self._cache.get((g, e))
+        if hit is not None:
+            return hit
+        rng = np.random.default_rng([self.seed, 7, g, e + (1 << 40)])
+        m = int(rng.integers(self.n_markers))
+        d = rng.standard_normal(3)
+        d /= max(float(np.linalg.norm(d)), 1e-12)
+        out = (m, d * rng.uniform(self.distance_mm[0], self.distance_mm[1]))
+        self._cache[(g, e)] = out
+        while len(self._cache) > 64 * max(self.count, 1):
+            self._cache.popitem(last=False)
+        return out
+
+    def __call__(self, t: FloatArray, seen: FloatArray, marker_R: FloatArray) -> FloatArray:
+        """(B,) s, markers (B, M, 3) world, each marker's segment rotation (B, M, 3, 3) -> (B, count, 3)."""
+        b = t.shape[0]
+        out = np.zeros((b, self.count, 3))
+        if self.n_markers == 0:
+            return out
+        epochs = np.floor((t[:, None] + self.phase_s[None, :]) / self.persist_s).astype(np.int64)  # (B, G)
+        mk = np.zeros((b, self.count), dtype=np.int64)
+        off = np.zeros((b, self.count, 3))
+        for g in range(self.count):
+            for e in np.unique(epochs[:, g]).tolist():
+                rows = epochs[:, g] == e
+                m, o = self._epoch(g, int(e))
+                mk[rows, g] = m
+                off[rows, g] = o
+        rows_b = np.arange(b)[:, None]
+        placed: FloatArray = seen[rows_b, mk] + np.einsum("bgij,bgj->bgi", marker_R[rows_b, mk], off)
+        return placed
+
+
+def static_reflections(seed: int, count: int, volume_mm: tuple[float, float, float]) -> FloatArray:
+    """(count, 3) fixed points in the volume: shiny things the cameras see all session."""
+    out: FloatArray = uniform_ghosts(np.random.default_rng([seed, 8]), (1, count), volume_mm)[0]
+    return out

@@ -49,7 +49,10 @@ class SimConfig:
         [``burst_min_ms``, ``burst_max_ms``]; started at random so the hidden fraction of every
         marker is ``occlusion``).
     ghosts: points per frame uniform in the volume. ghosts_near: points per frame at
-        ``ghost_near_mm`` (min, max) from a random visible marker (the hard case).
+        ``ghost_near_mm`` (min, max) from a random visible marker (the hard case); with
+        ``ghost_persist_ms`` > 0 each near ghost follows one marker (visible or not) at a fixed
+        offset in its segment frame for that long, then moves to another.
+    reflections: fixed points in the volume, present in every frame (static reflections).
     shuffle: points in random order (True) or markers first in model order, then ghosts.
     seed: the seed of everything random.
     subjects: how many subjects when one model is given (the same model under numbered names);
@@ -78,6 +81,8 @@ class SimConfig:
     ghosts: int = 0
     ghosts_near: int = 0
     ghost_near_mm: tuple[float, float] = (10.0, 30.0)
+    ghost_persist_ms: float = 0.0
+    reflections: int = 0
     shuffle: bool = True
     seed: int = 1
     subjects: int = 1
@@ -133,7 +138,9 @@ class SimConfig:
             p.append(f"sim.burst_sigma: {self.burst_sigma} must be in [0, 3]")
         if finite("burst_marker_share", self.burst_marker_share) and not 0.0 < self.burst_marker_share <= 1.0:
             p.append(f"sim.burst_marker_share: {self.burst_marker_share} must be in (0, 1]")
-        for name in ("ghosts", "ghosts_near"):
+        if finite("ghost_persist_ms", self.ghost_persist_ms) and not 0.0 <= self.ghost_persist_ms <= 60_000.0:
+            p.append(f"sim.ghost_persist_ms: {self.ghost_persist_ms} must be in [0, 60000]")
+        for name in ("ghosts", "ghosts_near", "reflections"):
             v = int(getattr(self, name))
             if not 0 <= v <= MAX_GHOSTS:
                 p.append(f"sim.{name}: {v} must be in [0, {MAX_GHOSTS}]")
@@ -175,8 +182,11 @@ PRESETS: dict[str, SimConfig] = {
     "stress-two": SimConfig(scenario="two", noise_mm=1.0, occlusion=0.1, occlusion_mode="bursty", ghosts=3, ghosts_near=2, frames=10_000),
     # boot: 0.5 s at 240 Hz of a subject standing anywhere, any heading
     "boot": SimConfig(scenario="boot", noise_mm=1.0, occlusion=0.05, occlusion_mode="random", ghosts=3, frames=120),
-    # closer to a real lab: skin motion and near-marker ghosts on top of the target
-    "realistic": SimConfig(scenario="walk", noise_mm=0.8, soft_tissue_mm=3.0, occlusion=0.1, occlusion_mode="bursty", ghosts=3, ghosts_near=2),
+    # closer to a real lab: skin motion, ghosts that follow markers for a while, static reflections
+    "realistic": SimConfig(
+        scenario="walk", noise_mm=0.8, soft_tissue_mm=3.0, occlusion=0.1, occlusion_mode="bursty", ghosts=3, ghosts_near=2,
+        ghost_persist_ms=150.0, reflections=2,
+    ),
 }
 
 

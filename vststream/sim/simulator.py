@@ -24,7 +24,14 @@ from vststream.frames import MAX_POINTS, NO_ID, MarkerFrame, now_us
 from vststream.geometry.rotations import matrix_to_quat
 from vststream.kinematics.forward import forward
 from vststream.kinematics.tree import Skeleton
-from vststream.sim.markers import BurstOcclusion, SoftTissue, near_ghosts, uniform_ghosts
+from vststream.sim.markers import (
+    BurstOcclusion,
+    PersistentNearGhosts,
+    SoftTissue,
+    near_ghosts,
+    static_reflections,
+    uniform_ghosts,
+)
 from vststream.sim.motion import (
     EllipsePath,
     FourierSeries,
@@ -231,10 +238,10 @@ class Simulator:
         self.marker_segment = np.concatenate(
             [s.marker_segment + self._sg_off[k] for k, s in enumerate(self.skeletons)] or [np.zeros(0, np.int64)]
         )
-        worst = self.n_markers_total + cfg.ghosts + cfg.ghosts_near
-        if worst > MAX_POINTS:
+        extra = cfg.ghosts + cfg.ghosts_near + cfg.reflections
+        if self.n_markers_total + extra > MAX_POINTS:
             raise ConfigError(
-                [f"sim: {self.n_markers_total} markers + {cfg.ghosts + cfg.ghosts_near} ghosts per frame is over MAX_POINTS ({MAX_POINTS})"]
+                [f"sim: {self.n_markers_total} markers + {extra} ghosts per frame is over MAX_POINTS ({MAX_POINTS})"]
             )
         self.plans: tuple[MotionPlan, ...] = self._make_plans()
         self._sta = (
@@ -254,6 +261,12 @@ class Simulator:
                 max_ms=cfg.burst_max_ms,
                 share=cfg.burst_marker_share,
             )
+        self._persistent = (
+            PersistentNearGhosts(cfg.seed, cfg.ghosts_near, self.n_markers_total, cfg.ghost_persist_ms / 1000.0, cfg.ghost_near_mm)
+            if cfg.ghosts_near and cfg.ghost_persist_ms > 0.0
+            else None
+        )
+        self._reflections = static_reflections(cfg.seed, cfg.reflections, cfg.volume_mm)
         self._blocks: OrderedDict[int, _Block] = OrderedDict()
         self._drops: OrderedDict[int, BoolArray] = OrderedDict()
 
@@ -364,11 +377,8 @@ class Simulator:
         b = BLOCK_FRAMES
         mt = self.n_markers_total
         true = np.concatenate(mks, axis=1) if mks else np.zeros((b, 0, 3))
-        if self._sta is not None:
-            seg_r = np.concatenate(rs, axis=1)[:, self.marker_segment]
-            sta = np.einsum("bmij,bmj->bmi", seg_r, self._sta(t))
-        else:
-            sta = np.zeros_like(true)
+        marker_r = np.concatenate(rs, axis=1)[:, self.marker_segment] if mt else np.zeros((b, 0, 3, 3))
+        sta = np.einsum("bmij,bmj->bmi", marker_r, self._sta(t)) if self._sta is not None else np.zeros_like(true)
         rng = np.random.default_rng([cfg.seed, 5, k + (1 << 40)])
         noise = rng.standard_normal((b, mt, 3)) * cfg.noise_mm
         seen = true + sta + noise
@@ -381,8 +391,12 @@ class Simulator:
             assert self.occlusion is not None
             visible = ~self.occlusion.hidden(t)
         parts = [uniform_ghosts(rng, (b, cfg.ghosts), cfg.volume_mm)]
-        if cfg.ghosts_near:
+        if cfg.ghosts_near and self._persistent is None:
             parts.append(near_ghosts(rng, true + sta, visible, cfg.ghosts_near, cfg.ghost_near_mm))
+        elif self._persistent is not None:
+            parts.append(self._persistent(t, true + sta, marker_r))
+        if cfg.reflections:
+            parts.append(self._reflections[None] + rng.standard_normal((b, cfg.reflections, 3)) * cfg.noise_mm)
         ghosts = np.concatenate(parts, axis=1)
         keys = rng.random((b, mt + ghosts.shape[1]))
         return _Block(

@@ -4,7 +4,8 @@ Query keys (all optional): ``model`` (path of a .vst/.vsk, several separated by 
 ``demo``, the default), ``preset`` (a ``vststream.sim.PRESETS`` name the other keys then
 override), ``scenario``, ``rate`` (Hz), ``frames`` (end after N; default endless), ``noise``
 (mm, sd per axis), ``soft_tissue`` (mm), ``occlusion`` (fraction), ``occlusion_mode``
-(``random`` | ``bursty``), ``burst_ms``, ``ghosts``, ``ghosts_near``, ``shuffle``, ``seed``,
+(``random`` | ``bursty``), ``burst_ms``, ``ghosts``, ``ghosts_near``, ``ghost_persist_ms``,
+``reflections``, ``shuffle``, ``seed``,
 ``subjects``, ``spacing`` (mm), ``heading`` (deg), ``x``/``y`` (mm, where to stand),
 ``drop`` (fraction of frames the simulated camera system drops), ``realtime`` (1 = paced to the rate, the default; 0 = as fast as the reader takes them),
 ``ids`` (1 = send marker ids, as a labeled source would).
@@ -44,8 +45,9 @@ _FLOAT_KEYS = {
     "speed": "walk_speed_mm_s",
     "kick_speed": "kick_speed",
     "drop": "drop_frames",
+    "ghost_persist_ms": "ghost_persist_ms",
 }
-_INT_KEYS = {"ghosts": "ghosts", "ghosts_near": "ghosts_near", "seed": "seed", "frames": "frames", "subjects": "subjects"}
+_INT_KEYS = {"ghosts": "ghosts", "ghosts_near": "ghosts_near", "reflections": "reflections", "seed": "seed", "frames": "frames", "subjects": "subjects"}
 _KNOWN = {*_FLOAT_KEYS, *_INT_KEYS, "model", "preset", "scenario", "occlusion_mode", "shuffle", "realtime", "ids", "x", "y"}
 
 

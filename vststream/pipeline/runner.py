@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -295,45 +295,66 @@ class Pipeline:
             if not ch.put(f):
                 self.metrics.inc("vststream_dropped_total", stage="process")
 
+    async def _next_frame(self, ch: LatestChannel[MarkerFrame], stop: asyncio.Future[Any]) -> MarkerFrame | None:
+        """The next frame to process, or None when the pipeline stops."""
+        frame = ch.get_nowait()
+        if frame is not None:
+            return frame
+        if self._stopping.is_set():
+            return None
+        getter: asyncio.Future[Any] = asyncio.ensure_future(ch.get())
+        done, _ = await asyncio.wait({getter, stop}, return_when=asyncio.FIRST_COMPLETED)
+        if getter not in done:
+            getter.cancel()
+            return None
+        try:
+            got: MarkerFrame = getter.result()
+            return got
+        except ChannelClosed:
+            return None
+
     async def _process(self, r_i: int) -> None:
         ch = self._channels[r_i]
         proc = self.routes[r_i].processor
         loop = asyncio.get_running_loop()
         stop = asyncio.ensure_future(self._stopping.wait())
+        executor = self._executors[r_i] if self._executors else None
+        # thread mode: the next frame is handed to the worker *before* the current one is published,
+        # so label + solve of frame n+1 overlap the fan-out of frame n
+        pending: tuple[MarkerFrame, int, asyncio.Future[PoseFrame]] | None = None
         try:
             while True:
-                frame = ch.get_nowait()
-                if frame is None:
-                    if self._stopping.is_set():
+                if pending is None:
+                    frame = await self._next_frame(ch, stop)
+                    if frame is None:
                         return
-                    getter = asyncio.ensure_future(ch.get())
-                    done, _ = await asyncio.wait({getter, stop}, return_when=asyncio.FIRST_COMPLETED)
-                    if getter not in done:
-                        getter.cancel()
-                        return
-                    try:
-                        frame = getter.result()
-                    except ChannelClosed:
-                        return
-                t_start = now_us()
-                if self._executors:
-                    fut = loop.run_in_executor(self._executors[r_i], proc.process, frame)
-                    try:
-                        pose = await fut
-                    except Exception:
-                        self._process_failed(frame)
+                    t_start = now_us()
+                    if executor is None:
+                        try:
+                            pose = proc.process(frame)
+                        except Exception:
+                            self._process_failed(frame)
+                            continue
+                        self._processed(frame, pose, t_start)
+                        await asyncio.sleep(0)  # let the relays and the sockets run between frames
                         continue
-                else:
-                    try:
-                        pose = proc.process(frame)
-                    except Exception:
-                        self._process_failed(frame)
-                        continue
+                    pending = (frame, t_start, loop.run_in_executor(executor, proc.process, frame))
+                frame, t_start, fut = pending
+                pending = None
+                try:
+                    pose = await fut
+                except Exception:
+                    self._process_failed(frame)
+                    continue
+                nxt = ch.get_nowait()
+                if nxt is not None:
+                    pending = (nxt, now_us(), loop.run_in_executor(executor, proc.process, nxt))
                 self._processed(frame, pose, t_start)
-                # let the publishers' relay tasks and the sockets run between two frames
                 await asyncio.sleep(0)
         finally:
             stop.cancel()
+            if pending is not None:
+                pending[2].cancel()
 
     def shutdown_executors(self) -> None:
         for ex in self._executors:

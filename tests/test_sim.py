@@ -592,3 +592,20 @@ def test_static_reflections_stay_put() -> None:
     later = np.sort(sim.frame(1000).points[sim.frame(1000).point_marker < 0], axis=0)
     assert first.shape == (3, 3)
     assert np.abs(first - later).max() < 5.0
+
+
+def test_segments_no_marker_can_see_are_held_at_neutral() -> None:
+    b = SkeletonBuilder("Tail")
+    b.add_segment("Pelvis", None, JointType.FREE, mean=[0, 0, 0, 0, 0, 1000.0])
+    b.add_segment("LFemur", "Pelvis", JointType.BALL, pre_position=[0, 90, -70])
+    b.add_segment("LTibia", "LFemur", JointType.HINGE, pre_position=[0, 0, -400], axis=[0, 1, 0])
+    b.add_segment("Tail", "Pelvis", JointType.BALL, pre_position=[-100, 0, 0])  # no markers
+    for m, seg, p in (("A", "Pelvis", (50, 50, 0)), ("B", "Pelvis", (-50, -50, 0)), ("C", "LFemur", (0, 50, -200)),
+                      ("D", "LTibia", (0, 50, -200)), ("E", "LTibia", (50, 0, -400))):
+        b.add_marker(m, seg, p)
+    sk = b.build()
+    tail = slice(int(sk.dof_start[3]), int(sk.dof_start[3]) + 3)
+    for scenario in SCENARIOS:
+        q = Simulator(sk, SimConfig(scenario=scenario, seed=1)).joint_states(np.arange(0, 20, 0.1))[0]
+        assert np.ptp(q[:, tail], axis=0).max() == 0.0
+        assert np.ptp(q[:, int(sk.dof_start[1])]) > 0.0

@@ -203,6 +203,8 @@ class BodyFrame:
     free_roots: indices of root segments with a Free joint (the ones the scenario places).
     leg_length_mm: hip height (or 0.53 × body height) at the neutral pose.
     rot_dof: (D,) True where a joint-state entry is an angle (False for Free translations).
+    seen_dof: (D,) True where the entry moves some marker (its segment or a descendant carries
+        markers); the others are held at the neutral pose: no camera could see them move.
     """
 
     axes: FloatArray
@@ -219,6 +221,7 @@ class BodyFrame:
     free_roots: tuple[int, ...]
     leg_length_mm: float
     rot_dof: npt.NDArray[np.bool_]
+    seen_dof: npt.NDArray[np.bool_]
 
     @property
     def forward(self) -> FloatArray:
@@ -347,6 +350,10 @@ def analyse_body(skel: Skeleton) -> BodyFrame:
         if int(skel.joint_type[s]) == JointType.FREE:
             d0 = int(skel.dof_start[s])
             rot_dof[d0 + 3 : d0 + 6] = False
+    carries = np.zeros(n, dtype=bool)
+    carries[np.unique(skel.marker_segment)] = True
+    seen_seg = (skel.subtree_mask() & carries[None, :]).any(axis=1) if n else carries
+    seen_dof = np.repeat(seen_seg, skel.dof_count) if n else np.zeros(0, dtype=bool)
     return BodyFrame(
         axes=axes,
         q0=q0,
@@ -362,6 +369,7 @@ def analyse_body(skel: Skeleton) -> BodyFrame:
         free_roots=free_roots,
         leg_length_mm=leg,
         rot_dof=rot_dof,
+        seen_dof=seen_dof,
     )
 
 
@@ -739,6 +747,7 @@ def _sway_amplitude(skel: Skeleton, body: BodyFrame, rot_deg: float, root_rot_de
     amp = np.minimum(rot_deg * DEG, 0.25 * sd)
     amp[~body.rot_dof] = 0.0
     amp[skel.dof_locked] = 0.0
+    amp[~body.seen_dof] = 0.0
     for r in range(skel.n_segments):
         if skel.parent[r] < 0:
             d0, dc = int(skel.dof_start[r]), int(skel.dof_count[r])
@@ -750,7 +759,8 @@ def _sway_amplitude(skel: Skeleton, body: BodyFrame, rot_deg: float, root_rot_de
 def _rom_samples(skel: Skeleton, body: BodyFrame, rng: np.random.Generator) -> tuple[FloatArray, float]:
     """Range-of-motion sweeps: the root first, then each segment with free DOFs in turn, each in
     its own window, every free entry swept by up to its prior sd (angles capped at 70°,
-    translations at 80 mm); knees and elbows bend one way only."""
+    translations at 80 mm); knees and elbows bend one way only, by up to twice the sd (110° at
+    most)."""
     d = skel.n_dof
     segs = [s for s in range(skel.n_segments) if skel.parent[s] >= 0 and int(skel.dof_count[s]) > 0]
     n_win = len(segs) + 1
@@ -784,6 +794,7 @@ def _rom_samples(skel: Skeleton, body: BodyFrame, rng: np.random.Generator) -> t
             carrier = np.sin(2.0 * math.pi * freqs[j] * dt + phase[j])
             if role in {"knee", "elbow"} and abs(align) > 0.8:
                 bend = 1.0 if role == "knee" else -1.0  # knee flexion is +L, elbow flexion -L
+                a = min(2.0 * float(sd_all[e]), 110.0 * DEG)  # one way only, so up to twice the sd
                 out[:, e] = math.copysign(1.0, align) * bend * a * win * 0.5 * (1.0 - np.cos(2.0 * math.pi * freqs[j] * dt))
             else:
                 out[:, e] = a * win * carrier
@@ -839,4 +850,7 @@ def build_plan(
     else:
         raise ValueError(f"unknown scenario {scenario!r}")
     assert periodic is None or periodic.cos_coef.shape[1] == d + ROOT_CHANNELS
+    if periodic is not None and not bd.seen_dof.all():
+        keep = np.concatenate([bd.seen_dof, np.ones(ROOT_CHANNELS, dtype=bool)])
+        periodic = FourierSeries(periodic.period_s, periodic.cos_coef * keep, periodic.sin_coef * keep)
     return MotionPlan(skel=skel, body=bd, scenario=scenario, path=path, periodic=periodic, sway=sway, time_offset_s=offset)

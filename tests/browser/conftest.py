@@ -8,10 +8,11 @@ the system one, with a fresh profile directory per test module.
 from __future__ import annotations
 
 import os
-import select
+import queue
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -28,7 +29,8 @@ CHROMIUM_ARGS = [
 ]
 VIEWPORT = {"width": 1100, "height": 750}
 ARTIFACTS = ROOT / "test-artifacts"
-START_TIMEOUT_S = 60.0
+MAX_OUTPUT_LINES = 2000
+START_TIMEOUT_S = 180.0   # a first daemon start may compile numba kernels on a loaded machine
 
 
 @pytest.fixture(scope="module")
@@ -77,32 +79,41 @@ class ServerProcess:
         self.proc: subprocess.Popen[str] | None = None
         self.url = ""
         self.output: list[str] = []
+        self._ready = False
 
     def start(self) -> ServerProcess:
         self.proc = subprocess.Popen([sys.executable, "-m", "vststream", *self.argv], stdout=subprocess.PIPE,
                                      stderr=subprocess.STDOUT, text=True, cwd=ROOT,
                                      env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        assert self.proc.stdout is not None
+        lines: queue.Queue[str | None] = queue.Queue()
+        # one thread drains the pipe for the whole life of the process (a full pipe would block it)
+        threading.Thread(target=self._drain, args=(self.proc, lines), name="server-output", daemon=True).start()
         deadline = time.monotonic() + START_TIMEOUT_S
         while time.monotonic() < deadline:
-            ready, _, _ = select.select([self.proc.stdout], [], [], 0.5)
-            if not ready:
-                if self.proc.poll() is not None:
-                    break
+            try:
+                line = lines.get(timeout=0.5)
+            except queue.Empty:
                 continue
-            line = self.proc.stdout.readline()
-            if not line:
+            if line is None:
                 break
-            self.output.append(line)
             if self.ready_words in line:
                 word = next(w for w in line.split() if w.startswith(("http://", "ws://")))
                 self.url = word.replace("ws://", "http://").rstrip(".,;")
                 if not self.url.endswith("/"):
                     self.url += "/"
-                os.set_blocking(self.proc.stdout.fileno(), False)
+                self._ready = True
                 return self
         self.stop()
         raise AssertionError(f"{self.argv} did not become ready: {''.join(self.output)}")
+
+    def _drain(self, proc: subprocess.Popen[str], lines: queue.Queue[str | None]) -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            if len(self.output) < MAX_OUTPUT_LINES:
+                self.output.append(line)
+            if not self._ready:
+                lines.put(line)
+        lines.put(None)
 
     @property
     def port(self) -> int:
@@ -122,8 +133,6 @@ class ServerProcess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(timeout=10)
-        if self.proc is not None and self.proc.stdout is not None:
-            self.proc.stdout.close()
 
 
 @pytest.fixture

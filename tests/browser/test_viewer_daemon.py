@@ -24,7 +24,7 @@ import pytest
 from tests.browser.conftest import ServerProcess
 from tests.browser.png import read_png
 
-pytestmark = [pytest.mark.browser, pytest.mark.e2e]
+pytestmark = [pytest.mark.browser, pytest.mark.e2e, pytest.mark.timeout(600)]
 
 WAIT_MS = 30_000
 SEND_RATE_HZ = 120.0
@@ -119,12 +119,27 @@ def _check_connected_and_counting(page: Any) -> int:
 
 
 def _click_first_marker(page: Any, subject: str) -> str:
-    page.click("#pause")   # freeze the picture so the marker stays where it is drawn
+    """Follow the subject (it may walk under a panel), freeze the picture, click a labeled marker
+    that nothing covers, and wait for its name in the info panel."""
+    page.check("#follow")
+    page.click("#pause")
     page.wait_for_function("() => vstViewer.paused", timeout=WAIT_MS)
+    page.wait_for_function(
+        """(s) => { const r = document.getElementById('view').getBoundingClientRect();
+                    const p = vstViewer.screenPositionOf(vstViewer.hello.subjects[0].segments[0].name, s);
+                    return p && Math.hypot(p.x - r.width / 2, p.y - r.height / 2) < 2; }""",
+        arg=subject, timeout=WAIT_MS)
     _settle(page)
-    name = page.evaluate(
-        "(s) => vstViewer.markerStates().find((m) => m.subject === s && m.state === 'labeled').name", subject)
-    pos = page.evaluate("([n, s]) => vstViewer.screenPositionOf(n, s)", [name, subject])
+    found = page.evaluate(
+        """(s) => { const canvas = document.getElementById('view');
+                    for (const m of vstViewer.markerStates()) {
+                      if (m.subject !== s || m.state !== 'labeled') continue;
+                      const p = vstViewer.screenPositionOf(m.name, s);
+                      if (p && document.elementFromPoint(p.x, p.y) === canvas) return [m.name, p];
+                    }
+                    return null; }""", subject)
+    assert found is not None, "no labeled marker is visible on the canvas"
+    name, pos = found
     page.mouse.click(pos["x"], pos["y"])
     page.wait_for_function("(n) => document.getElementById('info').textContent.startsWith('marker ' + n + '\\n')",
                            arg=name, timeout=WAIT_MS)

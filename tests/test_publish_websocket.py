@@ -215,20 +215,45 @@ async def test_close_sends_going_away() -> None:
 
 
 async def test_dropped_notice_for_rate_all_only() -> None:
-    pub = await _publisher()
+    pub = await _publisher(stall_timeout_s=60.0, write_limit=16 * 1024)
     try:
-        async with connect(pub.url, compression=None) as all_ws, connect(pub.url, compression=None) as latest_ws:
+        async with connect(pub.url, compression=None, max_queue=1) as all_ws, \
+                connect(pub.url, compression=None, max_queue=1) as latest_ws:
             await _recv(all_ws)
             await _recv(latest_ws)
             await latest_ws.send('{"type":"subscribe","rate":"latest"}')
             await asyncio.sleep(0.2)
             await _wait_clients(pub, 2)
-            for i in range(3):  # in one go: the relays get the third, the first two are replaced
+            all_ws.transport.pause_reading()
+            latest_ws.transport.pause_reading()
+            # publish until both connections' server-side buffers are over the write limit, then more:
+            # the relays are blocked, their slots get replaced (latest wins)
+            last = 0
+            for i in range(5000):
                 pub.publish(pose_frame(SKEL, i))
-            assert await _recv(all_ws) == {"type": "dropped", "count": 2}
-            assert (await _recv(all_ws))["frame"] == 2
-            assert (await _recv(latest_ws))["frame"] == 2
-            assert pub.metrics.get("vststream_ws_client_dropped_total") == 4
+                last = i
+                await asyncio.sleep(0.0005)
+                if pub.metrics.get("vststream_ws_client_dropped_total") >= 20:
+                    break
+            assert pub.metrics.get("vststream_ws_client_dropped_total") >= 20
+            all_ws.transport.resume_reading()
+            latest_ws.transport.resume_reading()
+
+            async def read_until_last(ws: object) -> list[dict[str, object]]:
+                out = []
+                while True:
+                    m = await _recv(ws)
+                    out.append(m)
+                    if m.get("frame") == last:
+                        return out
+
+            got_all = await read_until_last(all_ws)
+            got_latest = await read_until_last(latest_ws)
+            notices = [m for m in got_all if m["type"] == "dropped"]
+            assert notices and all(int(m["count"]) >= 1 for m in notices)  # type: ignore[call-overload]
+            assert not [m for m in got_latest if m["type"] == "dropped"]
+            frames = [m["frame"] for m in got_all if m["type"] == "frame"]
+            assert frames == sorted(frames)
     finally:
         await pub.aclose()
 

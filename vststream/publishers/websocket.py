@@ -116,11 +116,36 @@ class _Client:
         self.busy_since: float | None = None
         self.closing_since: float | None = None
 
-    def offer(self, enc: FrameEncoder) -> bool:
-        """Put a frame in the slot; returns False when it replaced an unsent one."""
+    def offer(self, enc: FrameEncoder, write_limit: int) -> bool:
+        """Send or queue one frame; returns False when it replaced an unsent one.
+
+        Fast path (the broadcast pattern): when the relay is idle, nothing is queued and the
+        transport has room, the frame is written to the connection right here, synchronously.
+        Otherwise it goes to the one-frame slot and the relay task sends it (latest wins).
+        """
         sub = self.sub
         self.seen += 1
         if sub.rate == "divisor" and (self.seen - 1) % sub.divisor:
+            return True
+        ws = self.ws
+        if (
+            self.slot is None
+            and self.busy_since is None
+            and not self.control
+            and not self.dropped_pending
+            and ws.protocol.state is State.OPEN
+            and ws.send_in_progress is None
+            and ws.transport.get_write_buffer_size() <= write_limit
+        ):
+            try:
+                if sub.format == FORMAT_BINARY:
+                    ws.protocol.send_binary(_binary(enc, sub))
+                else:
+                    ws.protocol.send_text(enc.json(sub))
+                ws.send_data()
+            except Exception:  # a connection failing under us: leave it to the handler
+                return True
+            self.sent += 1
             return True
         replaced = self.slot is not None
         self.slot = enc
@@ -265,8 +290,9 @@ class WebSocketPublisher(Publisher):
             return
         enc = FrameEncoder(frame, t_publish_us=now_us())
         dropped = 0
+        limit = self.settings.write_limit
         for c in self._clients:
-            if not c.offer(enc):
+            if not c.offer(enc, limit):
                 dropped += 1
         if dropped:
             self.metrics.inc("vststream_ws_client_dropped_total", dropped)
@@ -277,7 +303,7 @@ class WebSocketPublisher(Publisher):
 
     def _collect(self) -> None:
         self.metrics.set("vststream_ws_clients", len(self._clients))
-        self.metrics.set("vststream_ws_messages_sent_total", self._sent)
+        self.metrics.set("vststream_ws_messages_sent_total", self._sent + sum(c.sent for c in self._clients))
 
     # -- HTTP side -------------------------------------------------------------------------
 
@@ -355,6 +381,7 @@ class WebSocketPublisher(Publisher):
             pass
         finally:
             self._clients.discard(client)
+            self._sent += client.sent
             relay.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await relay
@@ -394,19 +421,11 @@ class WebSocketPublisher(Publisher):
                     await ws.send(encode_dropped(n), text=True)
                 sub = client.sub
                 if sub.format == FORMAT_BINARY:
-                    key = sub.encoding_key
-                    data = enc.cached(key)
-                    if data is None:
-                        data = pose_binary.encode_frame(
-                            enc.frame, t_publish_us=enc.t_publish_us, subjects=sub.subjects, fields=sub.fields
-                        )
-                        enc.store(key, data)
-                    await ws.send(data, text=False)
+                    await ws.send(_binary(enc, sub), text=False)
                 else:
                     await ws.send(enc.json(sub), text=True)
                 client.busy_since = None
                 client.sent += 1
-                self._sent += 1
             except ConnectionClosed:
                 return
 
@@ -428,6 +447,16 @@ class WebSocketPublisher(Publisher):
                         c.closing_since = now
                     elif now - c.closing_since > CLOSING_ABORT_S:
                         ws.transport.abort()
+
+
+def _binary(enc: FrameEncoder, sub: Subscription) -> bytes:
+    """The binary encoding of a frame for a subscription, encoded once per distinct subscription."""
+    key = sub.encoding_key
+    data = enc.cached(key)
+    if data is None:
+        data = pose_binary.encode_frame(enc.frame, t_publish_us=enc.t_publish_us, subjects=sub.subjects, fields=sub.fields)
+        enc.store(key, data)
+    return data
 
 
 def _peer(ws: ServerConnection) -> str:

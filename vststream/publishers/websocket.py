@@ -1,9 +1,11 @@
 """WebSocket publisher (PROTOCOLS.md section 2) with the HTTP side of the same port.
 
-One mailbox and one relay task per client (DESIGN.md convention 7): ``publish`` puts the frame in
-every client's one-frame slot without awaiting; a client whose relay is still busy with the
-previous frame has it replaced (counted, and told with a ``dropped`` notice when its rate is
-``all``). Each frame is encoded at most once per distinct subscription (``FrameEncoder`` cache).
+One mailbox and one relay task per client (DESIGN.md convention 7): ``publish`` never awaits. A
+client whose relay is idle and whose transport buffer is under ``write_limit`` gets the frame
+written at once (the cost of websockets' ``broadcast``: ~9 µs per client-message here against ~17 µs
+through the relay); otherwise the frame goes into the client's one-frame slot for its relay, and a
+frame still waiting there is replaced (latest wins; counted, and told with a ``dropped`` notice when
+the client's rate is ``all``). Each frame is encoded at most once per distinct subscription (``FrameEncoder`` cache).
 A relay whose send does not finish within ``stall_timeout_s`` (the peer stopped reading, so the
 write buffer sits above ``write_limit``) has its transport aborted: the buffer is freed and the
 others never wait. permessage-deflate is off unless asked for (notes/fanout.md: it saturates near

@@ -1,9 +1,10 @@
 """One parser for every VST/VSK layout (data/README.md, docs/conventions.md).
 
 Hardened XML: lxml with entity resolution off, no DTD loading, no network, ``huge_tree`` off, and
-a size limit checked before parsing (``MAX_TEMPLATE_BYTES``). A document that declares entities
-or holds entity references is refused outright (billion laughs, XXE), so nothing outside the
-file ever reaches the model or an error message.
+a size limit checked before parsing (``MAX_TEMPLATE_BYTES``). A document that declares entities,
+has a DOCTYPE or holds entity references is refused before or right after parsing (billion
+laughs, XXE, external DTDs), so nothing outside the file is read or reaches the model or an
+error message.
 
 Layouts:
 
@@ -180,6 +181,12 @@ class _Parser:
             raise self.err(f"{len(self.data)} bytes, more than the limit of {MAX_TEMPLATE_BYTES}")
         if not self.data.strip():
             raise self.err("empty file")
+        if b"<!ENTITY" in self.data:
+            # refused before libxml2 sees it: no entity (internal, external or parameter) is ever expanded
+            raise self.err("the document declares XML entities: refused (entity expansion is not allowed)")
+        if b"<!DOCTYPE" in self.data:
+            # libxml2 may still open a SYSTEM external subset (a local file) even with load_dtd off
+            raise self.err("the document has a DOCTYPE: refused (no real template has one; DTDs are never loaded)")
         try:
             root = etree.fromstring(self.data, parser=_parser())
         except etree.XMLSyntaxError as exc:

@@ -40,7 +40,10 @@ async def test_typed_frames(fmt: str) -> None:
     feeder = asyncio.create_task(_feed(pub, 0, stop))
     try:
         async with Client(pub.url, format=fmt, fields=["segments", "markers", "unlabeled", "local"]) as c:
-            f = await anext(aiter(c))
+            # frames published before the server has read the subscribe message come in the defaults
+            async for f in c:
+                if next(iter(f.subjects[0].segments.values())).local_q is not None:
+                    break
         assert c.hello is not None and c.hello.subjects[0].name == "Demo"
         info = c.hello.subjects[0]
         assert info.segments == SKEL.segment_names and info.parents[0] is None

@@ -9,7 +9,9 @@
 
 The connection is reopened with a capped backoff when it drops (``reconnect=True``); the
 subscription is sent again and ``client.hello`` is refreshed. A refused token (HTTP 401) is not
-retried: it raises ``ClientError``. ``dropped`` counts frames the server said it skipped.
+retried: it raises ``ClientError``. ``dropped`` counts frames the server said it skipped. The
+subscription is sent right after the handshake: a frame published before the server has read it
+comes with the default fields.
 """
 
 from __future__ import annotations

@@ -151,3 +151,29 @@ async def test_ended_source_is_reopened() -> None:
     assert len(made) >= 3 and reg.get("vststream_source_restarts_total", source="list://a") >= 2
     openings = {f.t_capture_us - f.frame * 4000 for f in out.frames}
     assert len(openings) >= 2  # frames kept flowing after the source was reopened
+
+
+class BuggySource(ListSource):
+    """Raises a programming error after a few frames."""
+
+    async def read(self) -> MarkerFrame | None:
+        if len(self.frames) == 2:
+            raise RuntimeError("bug in a source")
+        return await super().read()
+
+
+async def test_a_source_that_raises_is_reopened_not_fatal() -> None:
+    out = Collect()
+    made: list[BuggySource] = []
+
+    def factory() -> Source:
+        s = BuggySource(_frames(5, t0=now_us()), gap_s=0.002)
+        made.append(s)
+        return s
+
+    pipe = Pipeline(
+        sources=[SourceSlot(url="list://bug", factory=factory)], routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))],
+        publishers=[out], metrics=Registry(), restart_sources=True,
+    )
+    await _run(pipe, 1.0)
+    assert len(made) >= 2 and len({f.t_capture_us - f.frame * 4000 for f in out.frames}) >= 2

@@ -257,6 +257,8 @@ class Pipeline:
                         self._on_frame(idx, frame)
                 except (OSError, SourceError) as exc:
                     log.warning("source %s failed: %s", slot.url, exc)
+                except Exception:  # a bug in one source must not stop the daemon: log it, reopen
+                    log.exception("source %s raised; reopening it", slot.url)
                 if ended:
                     log.info("source %s ended", slot.url)
                 try:

@@ -233,12 +233,44 @@ def test_index_skips_garbage_builds_a_hello_and_caps_gaps(tmp_path: Path) -> Non
         server.close()
 
 
-def test_hello_in_the_file_wins(tmp_path: Path) -> None:
+def test_hellos_apply_to_the_frames_after_them(tmp_path: Path) -> None:
     path = tmp_path / "h.jsonl"
-    path.write_bytes(orjson.dumps(frame(0, rate_hz=100.0)) + b"\n" + orjson.dumps(hello()) + b"\n")
+    empty = {"type": "hello", "version": 1, "subjects": []}   # the recorder's before the topology is known
+    lines = [empty, hello(marker_positions=False), frame(0, rate_hz=100.0), hello(), frame(1, rate_hz=100.0),
+             frame(2, rate_hz=100.0), empty]
+    path.write_bytes(b"\n".join(orjson.dumps(x) for x in lines) + b"\n")
     idx = index_recording(path)
     assert not idx.synthesized_hello
-    assert "marker_positions" in idx.hello["subjects"][0]
+    assert idx.hello_starts == (0, 1)              # the trailing hello applies to no frame
+    assert idx.hello["subjects"][0]["name"] == "Test" and "marker_positions" not in idx.hello["subjects"][0]
+    assert "marker_positions" in idx.hellos[1]["subjects"][0]
+    assert [idx.epoch_of(i) for i in range(3)] == [0, 1, 1]
+
+
+async def test_a_client_gets_the_hello_of_the_frames_it_sees(tmp_path: Path) -> None:
+    path = tmp_path / "h.jsonl"
+    lines = [hello(marker_positions=False), frame(0, rate_hz=100.0), hello(), frame(1, rate_hz=100.0),
+             frame(2, rate_hz=100.0)]
+    path.write_bytes(b"\n".join(orjson.dumps(x) for x in lines) + b"\n")
+    async for r in _start(path, paused=True):
+        async with connect(r.url) as ws:
+            first = orjson.loads(await ws.recv())
+            assert first["type"] == "hello" and "marker_positions" not in first["subjects"][0]
+            assert first["replay"]["first_frame_index"] == 0
+            await _next(ws, "replay_state")
+            await ws.send(orjson.dumps({"type": "replay", "action": "seek", "index": 2}).decode())
+            h = orjson.loads(await ws.recv())
+            assert h["type"] == "hello" and "marker_positions" in h["subjects"][0]
+            assert h["replay"]["first_frame_index"] == 1 and h["mode"] == "replay"
+            assert orjson.loads(await ws.recv())["frame"] == FIRST_FRAME + 2
+            await _next(ws, "replay_state")
+            await ws.send(orjson.dumps({"type": "replay", "action": "step", "delta": -1}).decode())
+            assert orjson.loads(await ws.recv())["frame"] == FIRST_FRAME + 1   # same hello: none re-sent
+            await _next(ws, "replay_state")
+            await ws.send(orjson.dumps({"type": "replay", "action": "seek", "index": 0}).decode())
+            h = orjson.loads(await ws.recv())
+            assert h["type"] == "hello" and "marker_positions" not in h["subjects"][0]
+            assert orjson.loads(await ws.recv())["frame"] == FIRST_FRAME
 
 
 def test_no_frames_is_a_user_error(tmp_path: Path) -> None:

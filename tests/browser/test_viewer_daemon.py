@@ -218,3 +218,36 @@ def test_daemon_with_simulator(page: Any, processes: list[ServerProcess], artifa
     page.wait_for_function("() => vstViewer.connected && vstViewer.connects === 2", timeout=WAIT_MS)
     page.wait_for_function(f"() => vstViewer.framesReceived > {n + 50}", timeout=WAIT_MS)
     page.screenshot(path=str(artifacts / "daemon-sim-reconnected.png"))
+
+
+def test_a_daemon_recording_replays_in_the_viewer(page: Any, processes: list[ServerProcess], artifacts: Any,
+                                                  tmp_path: Any) -> None:
+    """Record with ``vststream serve --record``, then look at the .jsonl again with ``vststream view``."""
+    record_dir = tmp_path / "rec"
+    daemon = _serve("--ws", "127.0.0.1:0", "--source", "udp://127.0.0.1:0", "--record", str(record_dir)).start()
+    processes.append(daemon)
+    with DemoSender(_udp_port(daemon), max_frames=int(3 * SEND_RATE_HZ)) as sender:
+        deadline = time.monotonic() + 60
+        while sender.sent < 3 * SEND_RATE_HZ and time.monotonic() < deadline:
+            time.sleep(0.1)
+    time.sleep(1.0)   # the recorder flushes at least once a second
+    daemon.stop()     # SIGTERM: orderly shutdown flushes the files
+    (take,) = sorted(record_dir.glob("*.jsonl"))
+    viewer = ServerProcess(["view", str(take), "--http", "127.0.0.1:0", "--paused"], ready_words="open http://")
+    viewer.start()
+    processes.append(viewer)
+    frames_line = next(line for line in viewer.output if "open http://" in line)
+    recorded = int(re.search(r": (\d+) frames", frames_line).group(1))  # type: ignore[union-attr]
+    assert recorded >= 100, frames_line
+    page.goto(viewer.url)
+    page.wait_for_function("() => window.vstViewer && vstViewer.mode === 'file' && vstViewer.markerStates().length >= 20",
+                           timeout=WAIT_MS)
+    assert page.evaluate("vstViewer.replay.frames") == recorded
+    subject = page.evaluate("vstViewer.hello.subjects[0].name")
+    assert page.evaluate("(s) => vstViewer.markerStates().filter((m) => m.subject === s).length", subject) >= 20
+    page.focus("#scrub")
+    page.keyboard.press("End")
+    page.wait_for_function(f"() => vstViewer.replay.index === {recorded - 1}", timeout=WAIT_MS)
+    page.wait_for_function("() => Number(document.getElementById('received').textContent) > 1", timeout=WAIT_MS)
+    _settle(page)
+    page.screenshot(path=str(artifacts / "daemon-recording-replay.png"))

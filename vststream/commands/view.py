@@ -15,10 +15,13 @@ and reports ``{"type": "replay_state", "index", "frames", "playing", "speed", "l
 control and a few times a second while playing. ``subscribe`` is honoured for ``rate`` (all, latest,
 divisor) and ``subjects``; ``format`` must be ``json``.
 
-The file: one JSON object per line. ``{"type": "hello", ...}`` gives the topology (the first one
-wins); ``{"type": "frame", ...}`` lines (or objects with ``frame`` and ``subjects`` and no ``type``)
-are frames; anything else is skipped and counted. Only line offsets are kept in memory, so long
-recordings replay without loading them.
+The file: one JSON object per line (what ``vststream serve --record`` writes). ``{"type": "hello",
+...}`` gives the topology of the frames after it: the last hello before the first frame is the
+file's hello, and a later one (the topology changed while recording) is sent to a client before
+the first frame it applies to, whichever way the client seeks. ``{"type": "frame", ...}`` lines (or
+objects with ``frame`` and ``subjects`` and no ``type``) are frames; anything else is skipped and
+counted. Without any hello, one is built from the first frame (names only: no bones). Only line
+offsets are kept in memory, so long recordings replay without loading them.
 """
 
 from __future__ import annotations
@@ -54,6 +57,7 @@ MAX_REPLAY_FRAMES = 20_000_000          # offsets kept in memory: 24 bytes each
 MAX_INBOUND_BYTES = 64 * 1024           # client control messages are tiny
 NOMINAL_PERIOD_US = 4167                # frame spacing assumed when a frame has no usable time
 MAX_GAP_US = 1_000_000                  # a longer pause in the recording replays as 1 s
+MAX_HELLOS = 10_000                     # topology changes kept from one file
 MAX_BURST_FRAMES = 480                  # rate "all": frames sent in one catch-up, older ones dropped
 LATEST_MIN_INTERVAL_S = 0.002           # rate "latest": at most 500 messages/s
 STATE_PERIOD_S = 0.25                   # replay_state while playing
@@ -74,7 +78,8 @@ class RecordingIndex:
     """
 
     path: Path
-    hello: dict[str, Any]
+    hellos: tuple[dict[str, Any], ...]
+    hello_starts: tuple[int, ...]
     offsets: array[int]
     lengths: array[int]
     t_us: array[int]
@@ -85,6 +90,15 @@ class RecordingIndex:
     @property
     def frames(self) -> int:
         return len(self.offsets)
+
+    @property
+    def hello(self) -> dict[str, Any]:
+        """The hello of the first frame."""
+        return self.hellos[0]
+
+    def epoch_of(self, i: int) -> int:
+        """Index into ``hellos`` of the hello that applies to frame ``i``."""
+        return bisect.bisect_right(self.hello_starts, i) - 1
 
 
 def _is_frame(msg: dict[str, Any]) -> bool:
@@ -120,7 +134,8 @@ def index_recording(path: Path) -> RecordingIndex:
     lengths: array[int] = array("q")
     t_us: array[int] = array("q")
     untyped: set[int] = set()
-    hello: dict[str, Any] | None = None
+    hellos: list[dict[str, Any]] = []
+    hello_starts: list[int] = []
     first_frame: dict[str, Any] | None = None
     skipped = 0
     prev_t: int | None = None
@@ -150,8 +165,14 @@ def index_recording(path: Path) -> RecordingIndex:
                 skipped += 1
                 continue
             if msg.get("type") == "hello":
-                if hello is None:
-                    hello = msg
+                at = len(offsets)
+                if hello_starts and hello_starts[-1] == at:
+                    hellos[-1] = msg          # no frame in between: the later one counts
+                elif len(hellos) < MAX_HELLOS:
+                    hellos.append(msg)
+                    hello_starts.append(at)
+                else:
+                    skipped += 1
                 continue
             if not _is_frame(msg):
                 skipped += 1
@@ -181,11 +202,16 @@ def index_recording(path: Path) -> RecordingIndex:
             t_us.append(t)
     if first_frame is None:
         raise ViewError(f"{path}: no frame messages in the file ({skipped} lines skipped)")
-    synthesized = hello is None
-    if hello is None:
-        hello = _hello_from_frame(first_frame)
-    return RecordingIndex(path=path, hello=hello, offsets=offsets, lengths=lengths, t_us=t_us,
-                          untyped=frozenset(untyped), skipped_lines=skipped, synthesized_hello=synthesized)
+    synthesized = not hello_starts or hello_starts[0] != 0
+    if synthesized:
+        hellos.insert(0, _hello_from_frame(first_frame))
+        hello_starts.insert(0, 0)
+    if hello_starts[-1] >= len(offsets):   # a hello after the last frame applies to nothing
+        hellos.pop()
+        hello_starts.pop()
+    return RecordingIndex(path=path, hellos=tuple(hellos), hello_starts=tuple(hello_starts), offsets=offsets,
+                          lengths=lengths, t_us=t_us, untyped=frozenset(untyped), skipped_lines=skipped,
+                          synthesized_hello=synthesized)
 
 
 class RecordingReader:
@@ -215,8 +241,11 @@ def parse_hostport(text: str, *, option: str = "--http") -> tuple[str, int]:
 class _Player:
     """One connection's cursor over the recording and what it subscribed to."""
 
-    def __init__(self, reader: RecordingReader, *, speed: float, playing: bool, loop: bool) -> None:
+    def __init__(self, reader: RecordingReader, hello_texts: list[str], *, speed: float, playing: bool,
+                 loop: bool) -> None:
         self.reader = reader
+        self.hello_texts = hello_texts
+        self.epoch = -1                # index of the hello this client has
         self.rec = reader.index
         self.n = self.rec.frames
         self.speed = speed
@@ -325,6 +354,14 @@ class _Player:
             delay = max(delay, LATEST_MIN_INTERVAL_S)
         return min(delay, STATE_PERIOD_S)
 
+    async def send_frame(self, ws: ServerConnection, i: int) -> None:
+        """Frame ``i``, preceded by its hello when the client has another one."""
+        epoch = self.rec.epoch_of(i)
+        if epoch != self.epoch:
+            await ws.send(self.hello_texts[epoch])
+            self.epoch = epoch
+        await ws.send(self.frame_text(i))
+
     async def advance(self, ws: ServerConnection, target: int) -> None:
         first = self.index + 1
         if self.rate == "latest":
@@ -339,7 +376,7 @@ class _Player:
             todo = [i for i in range(first, target + 1) if i % div == 0]
         self.index = target
         for i in todo:
-            await ws.send(self.frame_text(i))
+            await self.send_frame(ws, i)
 
     async def run(self, ws: ServerConnection) -> None:
         loop = asyncio.get_running_loop()
@@ -349,7 +386,7 @@ class _Player:
             now = loop.time()
             if self.show_pending:
                 self.show_pending = False
-                await ws.send(self.frame_text(self.index))
+                await self.send_frame(ws, self.index)
                 self.state_pending = True
             if self.state_pending:
                 self.state_pending = False
@@ -388,14 +425,19 @@ class ReplayServer:
         self.speed = speed
         self.paused = paused
         self.loop = loop
-        hello = dict(index.hello)
+        self.hello_texts = [self._hello_text(h, k) for k, h in enumerate(index.hellos)]
+
+    def _hello_text(self, recorded: dict[str, Any], epoch: int) -> str:
+        idx = self.index
+        hello = dict(recorded)
         hello["type"] = "hello"
         hello.setdefault("version", 1)
         hello["server"] = f"vststream {__version__} (view)"
         hello["mode"] = "replay"
-        hello["replay"] = {"frames": index.frames, "t_first_us": index.t_us[0], "t_last_us": index.t_us[-1],
-                           "file": index.path.name, "loop": loop, "synthesized_hello": index.synthesized_hello}
-        self.hello_text = orjson.dumps(hello).decode()
+        hello["replay"] = {"frames": idx.frames, "t_first_us": idx.t_us[0], "t_last_us": idx.t_us[-1],
+                           "file": idx.path.name, "loop": self.loop, "first_frame_index": idx.hello_starts[epoch],
+                           "synthesized_hello": idx.synthesized_hello and epoch == 0}
+        return orjson.dumps(hello).decode()
 
     def process_request(self, connection: ServerConnection, request: Request) -> Response | None:
         if request.headers.get("Upgrade", "").lower() == "websocket":
@@ -419,9 +461,10 @@ class ReplayServer:
         return response
 
     async def handler(self, ws: ServerConnection) -> None:
-        player = _Player(self.reader, speed=self.speed, playing=not self.paused, loop=self.loop)
+        player = _Player(self.reader, self.hello_texts, speed=self.speed, playing=not self.paused, loop=self.loop)
         try:
-            await ws.send(self.hello_text)
+            await ws.send(self.hello_texts[0])
+            player.epoch = 0
             task = asyncio.create_task(player.run(ws))
             try:
                 async for raw in ws:

@@ -251,3 +251,15 @@ def test_a_daemon_recording_replays_in_the_viewer(page: Any, processes: list[Ser
     page.wait_for_function("() => Number(document.getElementById('received').textContent) > 1", timeout=WAIT_MS)
     _settle(page)
     page.screenshot(path=str(artifacts / "daemon-recording-replay.png"))
+
+
+def test_token_from_the_page_address_reaches_the_websocket(page: Any, processes: list[ServerProcess]) -> None:
+    daemon = _serve("--ws", "127.0.0.1:0", "--source", "udp://127.0.0.1:0", "--token", "s3cret").start()
+    processes.append(daemon)
+    page.goto(daemon.url)   # no token: the upgrade is refused with 401, the page keeps retrying and says why
+    page.wait_for_function("() => document.getElementById('status').textContent.includes('requires a token')",
+                           timeout=WAIT_MS)
+    assert page.evaluate("vstViewer.connected") is False and page.evaluate("vstViewer.hello") is None
+    page.goto(daemon.url + "?token=s3cret")
+    page.wait_for_function("() => vstViewer.connected && vstViewer.hello !== null", timeout=WAIT_MS)
+    assert page.text_content("#status") == "live"

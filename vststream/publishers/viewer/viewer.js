@@ -652,6 +652,10 @@
       cls = "disconnected";
       const s = Math.max(0, (st.retryAt - performance.now()) / 1000);
       text = "disconnected, retrying in " + s.toFixed(1) + " s (attempt " + st.reconnectAttempt + ")";
+      // a browser does not tell why a WebSocket upgrade failed: a refused token looks like a dead server
+      if (!st.everConnected && st.reconnectAttempt >= 3 && !params.get("token")) {
+        text += " \u2014 if the server requires a token, open this page with ?token=\u2026";
+      }
     } else {
       cls = st.everConnected ? "disconnected" : "connecting";
       text = st.everConnected ? "disconnected, retrying now…" : "connecting…";

@@ -72,11 +72,15 @@ class LabelerConfig:
     reacq_cap_mm: float = 30.0
     #: a marker unseen this many frames is re-acquired only unambiguously and rigidly consistent.
     reacq_after_frames: int = 3
+    #: a one-marker segment is re-acquired by the search only this close to its prediction (mm).
+    single_search_mm: float = 60.0
     #: rigidity tolerance (mm) for a re-acquired marker against labeled markers of its segment.
     rigid_tol_mm: float = 12.0
     #: a labeled point whose residual exceeds max(reject_sigma × sigma, reject_floor_mm) is dropped.
     reject_sigma: float = 4.0
     reject_floor_mm: float = 8.0
+    #: rejection rounds (drop the worst labels, refit) before a segment is declared lost.
+    reject_rounds: int = 2
     #: a segment whose median residual exceeds this (mm) is declared lost (labels dropped).
     seg_lost_mm: float = 25.0
     #: re-initialise a subject with fewer than this fraction of markers labeled for this long.
@@ -134,6 +138,9 @@ class _Track:
     groups: list[tuple[int, IntArray]] = field(default_factory=list)  # rigid marker groups (reacquire.py)
     dof_segment: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (D,) owning segment
     group_mask: BoolArray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))  # (G, M)
+    pair_a: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # marker pairs on one rigid body
+    pair_b: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    pair_d: FloatArray = field(default_factory=lambda: np.zeros(0))  # their model distance (mm)
 
 
 def _base_sigma(skel: Skeleton, floor: float) -> FloatArray:
@@ -167,6 +174,7 @@ class Labeler:
             "rejected": 0,
             "absurd_points": 0,
             "segment_searches_found": 0,
+            "rigid_drops": 0,
         }
         self._frame_index = 0
         self._last_frame: int | None = None
@@ -180,8 +188,25 @@ class Labeler:
         group_mask = np.zeros((len(groups), m), dtype=bool)
         for g, (_, gm) in enumerate(groups):
             group_mask[g, gm] = True
+        pa: list[int] = []
+        pb: list[int] = []
+        for _, gm in groups:
+            for x in range(gm.size):
+                for y in range(x + 1, gm.size):
+                    pa.append(int(gm[x]))
+                    pb.append(int(gm[y]))
+        # distances on the rigid body, from the reference pose (a group turns as one)
+        from vststream.kinematics.forward import forward
+
+        ref = forward(skel, skel.zero_state()).markers[0]
+        pair_a = np.asarray(pa, dtype=np.int64)
+        pair_b = np.asarray(pb, dtype=np.int64)
+        pair_d = np.linalg.norm(ref[pair_a] - ref[pair_b], axis=1) if pa else np.zeros(0)
         return _Track(
             name=name,
+            pair_a=pair_a,
+            pair_b=pair_b,
+            pair_d=pair_d,
             skel=skel,
             solver=self._solver_factory(skel),
             predictor=Predictor(skel, alpha=self.config.alpha),
@@ -349,7 +374,7 @@ class Labeler:
                 if reacq.any():
                     col[reacq & amb] = -1
                     labels[i][m] = col
-                    self._rigid_check(t, labels[i], points, m[reacq & ~amb])
+                    self._rigid_check(t, labels[i], points, m[reacq & ~amb], pred_rows[o : o + m.size][reacq & ~amb])
                 else:
                     labels[i][m] = col
                 o += m.size
@@ -362,6 +387,9 @@ class Labeler:
                 taken[lab[lab >= 0]] = True
             for i in tracked:
                 self._search_lost_segments(self.tracks[i], labels[i], fits1[i], points, taken)
+        # ---- rigidity: labels on one rigid body must keep their model distances (catches swaps)
+        for i in tracked:
+            self._rigid_consistency(self.tracks[i], labels[i], points)
         # ---- fit 2 + rejection + segment loss
         fits2: dict[int, Any] = {}
         for i in tracked:
@@ -370,14 +398,25 @@ class Labeler:
             ts = time.perf_counter_ns()
             fit = self._fit_labels(t, lab, points, np.asarray(fits1[i].q), cfg.iterations_round2)
             solve_ns += time.perf_counter_ns() - ts
-            res = np.asarray(fit.residuals, dtype=np.float64)
-            lm = lab >= 0
             sig = self._tight_sigma(t, np.arange(t.skel.n_markers))
             limit = np.maximum(cfg.reject_sigma * sig, cfg.reject_floor_mm)
-            bad = lm & np.isfinite(res) & (res > limit)
-            refit = False
+            # residual-based rejection, worst first: one bad label spreads residual over its chain,
+            # so drop the worst offenders and refit from the first fit before judging the rest
+            for _ in range(cfg.reject_rounds):
+                res = np.asarray(fit.residuals, dtype=np.float64)
+                bad = (lab >= 0) & np.isfinite(res) & (res > limit)
+                if not bad.any():
+                    break
+                worst = bad & (res >= 0.7 * float(res[bad].max()))
+                self.stats["rejected"] += int(worst.sum())
+                lab[worst] = -1
+                ts = time.perf_counter_ns()
+                fit = self._fit_labels(t, lab, points, np.asarray(fits1[i].q), cfg.iterations_round2)
+                solve_ns += time.perf_counter_ns() - ts
+            res = np.asarray(fit.residuals, dtype=np.float64)
+            bad = (lab >= 0) & np.isfinite(res) & (res > limit)
             if bad.any():
-                # segments whose residuals blew up: lost (labels dropped, wide search next frames)
+                # segments whose residuals still blow up: lost (labels dropped, searched for next frames)
                 for s in np.unique(t.skel.marker_segment[bad]):
                     sm = t.seg_markers[int(s)]
                     sl = sm[lab[sm] >= 0]
@@ -390,10 +429,8 @@ class Labeler:
                 rej = bad & (lab >= 0)
                 self.stats["rejected"] += int(rej.sum())
                 lab[rej] = -1
-                refit = True
-            if refit:
                 ts = time.perf_counter_ns()
-                fit = self._fit_labels(t, lab, points, np.asarray(fit.q), cfg.iterations_round2)
+                fit = self._fit_labels(t, lab, points, np.asarray(fits1[i].q), cfg.iterations_round2)
                 solve_ns += time.perf_counter_ns() - ts
             fits2[i] = fit
         # ---- state update, claims, subject health
@@ -439,19 +476,29 @@ class Labeler:
     def _round2_sigma(self, t: _Track, m: IntArray) -> FloatArray:
         cfg = self.config
         base = self._tight_sigma(t, m)
-        extra = np.minimum(cfg.reacq_growth_mm * np.minimum(t.miss[m], 10**4).astype(np.float64), cfg.reacq_cap_mm)
+        # widen only where the marker's segment was not measured last frame (its pose is a guess);
+        # a segment that is measured predicts its returning markers as well as the others
+        seg_measured = np.bincount(t.skel.marker_segment[t.miss == 0], minlength=t.skel.n_segments) > 0
+        grow = ~seg_measured[t.skel.marker_segment[m]]
+        extra = np.where(
+            grow, np.minimum(cfg.reacq_growth_mm * np.minimum(t.miss[m], 10**4).astype(np.float64), cfg.reacq_cap_mm), 0.0
+        )
         out: FloatArray = np.sqrt(base * base + extra * extra)
         return out
 
-    def _rigid_check(self, t: _Track, lab: IntArray, points: FloatArray, new: IntArray) -> None:
-        """Drop re-acquired labels that break their segment's rigid distances."""
+    def _rigid_check(self, t: _Track, lab: IntArray, points: FloatArray, new: IntArray, pred: FloatArray) -> None:
+        """Drop re-acquired labels that break their segment's rigid distances; a re-acquired
+        marker alone on its segment stays only inside the tight (unwidened) gate."""
         cfg = self.config
         loc = t.skel.marker_local
-        for mk in new:
+        tight = self._tight_sigma(t, new)
+        for k, mk in enumerate(new):
             s = int(t.skel.marker_segment[mk])
             others = [int(o) for o in t.seg_markers[s] if o != mk and lab[o] >= 0]
             if not others:
-                lab[mk] = -1  # nothing to check it against: the group search decides
+                d2 = float(np.sum((points[lab[mk]] - pred[k]) ** 2)) / float(tight[k]) ** 2
+                if d2 >= cfg.gate_chi2:
+                    lab[mk] = -1  # nothing to check it against and far: the group search decides
                 continue
             p = points[lab[mk]]
             errs = [
@@ -480,13 +527,38 @@ class Labeler:
             avail[had[had >= 0]] = True  # the round-2 picks of this group compete in the search
             p = int(skel.parent[s])
             centre = skel.pre_t[s].copy() if p < 0 else seg_t[p] + seg_R[p] @ skel.pre_t[s]
-            found = search_segment(centre, model[sm], points, avail, tol_mm=cfg.rigid_tol_mm)
+            found = search_segment(centre, model[sm], points, avail, tol_mm=cfg.rigid_tol_mm,
+                                   single_max_mm=cfg.single_search_mm)
             if found is None:
                 continue
             taken[had[had >= 0]] = False
             lab[sm] = found
             taken[found[found >= 0]] = True
             self.stats["segment_searches_found"] += 1
+
+    def _rigid_consistency(self, t: _Track, lab: IntArray, points: FloatArray) -> None:
+        if t.pair_a.size == 0:
+            return
+        cfg = self.config
+        a = lab[t.pair_a]
+        b = lab[t.pair_b]
+        ok = (a >= 0) & (b >= 0)
+        if not ok.any():
+            return
+        err = np.zeros(t.pair_a.size)
+        err[ok] = np.abs(np.linalg.norm(points[a[ok]] - points[b[ok]], axis=1) - t.pair_d[ok])
+        tol = np.maximum(cfg.rigid_tol_mm, 3.0 * np.sqrt(np.maximum(t.resid_ms[t.pair_a], t.resid_ms[t.pair_b])))
+        bad = ok & (err > tol)
+        while bad.any():
+            # drop the marker in the most broken pairs (ties: the larger total error)
+            m = t.skel.n_markers
+            cnt = np.bincount(t.pair_a[bad], minlength=m) + np.bincount(t.pair_b[bad], minlength=m)
+            tot = np.bincount(t.pair_a[bad], weights=err[bad], minlength=m) + np.bincount(
+                t.pair_b[bad], weights=err[bad], minlength=m)
+            worst = int(np.lexsort((tot, cnt))[-1])
+            lab[worst] = -1
+            self.stats["rigid_drops"] += 1
+            bad &= (t.pair_a != worst) & (t.pair_b != worst)
 
     def _fit_labels(self, t: _Track, lab: IntArray, points: FloatArray, q0: FloatArray, iterations: int) -> Any:
         obs = np.full((t.skel.n_markers, 3), np.nan)

@@ -42,11 +42,14 @@ def search_segment(
     *,
     tol_mm: float,
     max_angle_rad: float = 1.6,
+    single_max_mm: float = float("inf"),
 ) -> IntArray | None:
     """Labels (K,) (point index or -1) for a segment's K model markers (K, 3) about ``centre``.
 
     model: the markers' predicted positions (their distances to ``centre`` are the radii).
-    Returns None when nothing consistent (and unambiguous) is found.
+    single_max_mm: a one-marker segment's only shell candidate must also lie this close to its
+    prediction (a shell alone is a weak test). Returns None when nothing consistent (and
+    unambiguous) is found.
     """
     k = model.shape[0]
     idx = np.flatnonzero(available)
@@ -71,7 +74,7 @@ def search_segment(
         cands.append([int(x) for x in c] + [-1])
     if k == 1:
         real = cands[0][:-1]
-        if len(real) != 1:
+        if len(real) != 1 or float(np.linalg.norm(pts[real[0]] - model[0])) > single_max_mm:
             return None
         return np.array([idx[real[0]]], dtype=np.int64)
     total = 1

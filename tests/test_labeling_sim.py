@@ -1,0 +1,156 @@
+"""Labeler + solver against simulator ground truth (short versions of the issue-4 scenarios).
+
+The full-length runs (10 000 frames) and the stress figures are in benchmarks/bench_labeling.py.
+Labeling figures are counted after the boot window (0.5 s at 240 Hz, its own test below).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vststream.frames import MarkerFrame
+from vststream.kinematics import Skeleton, forward
+from vststream.kinematics import compile as compile_model
+from vststream.labeling.processor import FrameProcessor
+from vststream.labeling.score import SubjectScore, noise_floor_mm, wanted_points
+from vststream.sim import Simulator, preset
+from vststream.template import load_demo
+
+BOOT_FRAMES = 120  # 0.5 s at 240 Hz
+
+
+@pytest.fixture(scope="module")
+def demo() -> Skeleton:
+    return compile_model(load_demo())
+
+
+def _run(skel: Skeleton, name: str, frames: int, seed: int = 1, **over: object) -> tuple[list[SubjectScore], FrameProcessor, float]:
+    cfg = preset(name, frames=frames, seed=seed, **over)
+    sim = Simulator(skel, cfg)
+    first = sim.frame(0)
+    proc = FrameProcessor([(n, skel) for n in first.subject_names], rate_hz=cfg.rate_hz)
+    scores = [SubjectScore(n_segments=skel.n_segments, marker_segment=skel.marker_segment, loss_frames=24)
+              for _ in first.subject_names]
+    n_vis = 0.0
+    n_pose = 0
+    perm = list(range(len(scores)))
+    for i in range(frames):
+        f = sim.frame(i)
+        pf = proc.process(f.to_marker_frame())
+        labs = proc.last_labels
+        used = np.concatenate([lab[lab >= 0] for lab in labs])
+        assert used.size == np.unique(used).size, f"frame {i}: a point was claimed twice"
+        if i < BOOT_FRAMES:
+            continue
+        if i == BOOT_FRAMES:
+            # the same model twice: which body a subject booted on is arbitrary; fix it once here
+            perm = []
+            for lab in labs:
+                owners = f.point_subject[lab[lab >= 0]]
+                owners = owners[owners >= 0]
+                perm.append(int(np.bincount(owners).argmax()) if owners.size else len(perm))
+        for k, sc in enumerate(scores):
+            sc.add_labels(labs[k], wanted_points(f.point_subject, f.point_marker, perm[k], skel.n_markers))
+            tr = f.subjects[perm[k]]
+            sp = pf.subjects[k]
+            model = forward(skel, sp.q).markers[0]
+            sc.add_pose(model[tr.visible], tr.markers[tr.visible], sp.seg2world_R, tr.seg2world_R)
+            n_vis += float(tr.visible.sum())
+            n_pose += 1
+    return scores, proc, noise_floor_mm(cfg.noise_mm, skel.n_dof, n_vis / max(n_pose, 1))
+
+
+def test_target_walk(demo: Skeleton) -> None:
+    """1 mm noise, 10 % bursty occlusion, 5 ghosts/frame (2 near markers), walking, 240 Hz."""
+    (sc,), proc, floor = _run(demo, "target", 1500)
+    s = sc.summary()
+    assert s["unrecovered"] == 0
+    assert s["orient_mean_deg"] <= 1.0
+    assert s["wrong_pct"] <= 0.05, s
+    assert s["correct_pct"] >= 99.9, s
+    assert s["marker_rms_mm"] <= 1.3 * floor, (s, floor)
+    assert proc.stats["errors"] == 0
+
+
+def test_boot_anywhere_any_heading(demo: Skeleton) -> None:
+    """The boot preset: standing near neutral anywhere, any heading: labeled within 0.5 s."""
+    for seed in (1, 2, 3, 4):
+        cfg = preset("boot", seed=seed)
+        sim = Simulator(demo, cfg)
+        proc = FrameProcessor([("S", demo)], rate_hz=cfg.rate_hz)
+        first = None
+        for i in range(BOOT_FRAMES):
+            f = sim.frame(i)
+            proc.process(f.to_marker_frame())
+            want = wanted_points(f.point_subject, f.point_marker, 0, demo.n_markers)
+            got = proc.last_labels[0]
+            vis = want >= 0
+            if np.sum(vis & (got == want)) >= 0.95 * vis.sum() and np.sum(vis & (got >= 0) & (got != want)) == 0:
+                first = i
+                break
+        assert first is not None, f"seed {seed}: not labeled within 0.5 s"
+
+
+def test_reinitialisation_after_disappearing(demo: Skeleton) -> None:
+    """The subject leaves (no points for 1 s), comes back elsewhere in its walk: re-initialised."""
+    cfg = preset("target", frames=1400, seed=5)
+    sim = Simulator(demo, cfg)
+    proc = FrameProcessor([("S", demo)], rate_hz=cfg.rate_hz)
+    gone = range(300, 540)
+    back_at = None
+    for i in range(1400):
+        f = sim.frame(i)
+        mf = f.to_marker_frame()
+        if i in gone:
+            mf = MarkerFrame(points=mf.points[f.point_subject < 0], frame=mf.frame, t_capture_us=mf.t_capture_us)
+        pf = proc.process(mf)
+        if i in gone:
+            assert np.isfinite(pf.subjects[0].seg2world_t).all()
+            continue
+        if i > gone[-1] and back_at is None:
+            want = wanted_points(f.point_subject, f.point_marker, 0, demo.n_markers)
+            got = proc.last_labels[0]
+            vis = want >= 0
+            if np.sum(vis & (got == want)) >= 0.9 * vis.sum():
+                back_at = i
+    assert proc.stats["reinits"] >= 1
+    assert back_at is not None and back_at - gone[-1] <= BOOT_FRAMES, back_at
+
+
+@pytest.mark.xfail(strict=True, reason="known failure (measured 91.6 % correct, 5.6 % wrong for one subject): at boot a "
+                   "subject's hand takes the neighbour's wrist markers and keeps them; see benchmarks/bench_labeling.py")
+def test_two_subjects_close_together(demo: Skeleton) -> None:
+    """Same model twice, 1 m apart, walking side by side: no point claimed twice (checked every
+    frame in _run), both tracked, losses recovered."""
+    scores, proc, _ = _run(demo, "stress-two", 800)
+    assert proc.stats["subjects_tracking"] == 2
+    for sc in scores:
+        s = sc.summary()
+        assert s["correct_pct"] >= 95.0, s
+        assert s["unrecovered"] == 0, s
+
+
+def test_ids_from_the_simulator_with_wrong_ones(demo: Skeleton) -> None:
+    """Points with ids (a labeled replay): gated, a wrong id is caught and the point relabeled."""
+    cfg = preset("target", frames=400, seed=2, ghosts=0, ghosts_near=0)
+    sim = Simulator(demo, cfg)
+    proc = FrameProcessor([("S", demo)], rate_hz=cfg.rate_hz)
+    names = demo.marker_names
+    la, ra = names.index("LASI"), names.index("RASI")
+    for i in range(400):
+        f = sim.frame(i)
+        ids = np.where(f.point_marker >= 0, f.point_marker, 0xFFFF).astype(np.int64)
+        if i >= 200:  # the source swaps two ids from here on
+            ids = np.where(ids == la, -1, ids)
+            ids = np.where(ids == ra, la, ids)
+            ids = np.where(ids == -1, ra, ids)
+        mf = MarkerFrame(points=f.points, ids=ids, labels=names, frame=f.frame, t_capture_us=f.t_capture_us)
+        proc.process(mf)
+        if i >= 210:
+            want = wanted_points(f.point_subject, f.point_marker, 0, demo.n_markers)
+            got = proc.last_labels[0]
+            for m in (la, ra):
+                if want[m] >= 0:
+                    assert got[m] == want[m], f"frame {i}: {names[m]} keeps a wrong id"
+    assert proc.stats["wrong_ids"] > 0

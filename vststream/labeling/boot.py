@@ -70,9 +70,6 @@ class BootConfig:
     search_tol_mm: float = 20.0
     #: an ICP boot labeling this fraction of min(points, markers) is taken without the cluster search.
     good_enough_fraction: float = 0.9
-    #: after the boot fit, labels with a residual over max(prune_factor × median, prune_floor_mm) are dropped.
-    prune_factor: float = 4.0
-    prune_floor_mm: float = 6.0
     #: rigid-cluster candidates tried for the root, and label-and-fit passes per candidate.
     cluster_candidates: int = 6
     cluster_passes: int = 4
@@ -262,21 +259,6 @@ def _finish(
     obs = np.full((m, 3), np.nan)
     obs[ok] = points[labels[ok]]
     fit = solver.fit(obs, np.asarray(fit.q, dtype=np.float64), iterations=cfg.refine_iterations * 3)
-    # prune labels the body can only reach by bending (a neighbour's marker, a ghost), refit
-    res = np.asarray(fit.residuals, dtype=np.float64)
-    fin = ok & np.isfinite(res)
-    if fin.any():
-        limit = max(cfg.prune_factor * float(np.median(res[fin])), cfg.prune_floor_mm)
-        bad = fin & (res > limit)
-        if bad.any():
-            labels = labels.copy()
-            labels[bad] = -1
-            ok = labels >= 0
-            n_lab = int(ok.sum())
-            if n_lab < need:
-                return None
-            obs[bad] = np.nan
-            fit = solver.fit(obs, np.asarray(fit.q, dtype=np.float64), iterations=cfg.refine_iterations * 3)
     rms = float(fit.rms_mm)
     if not np.isfinite(rms) or rms > cfg.accept_rms_mm:
         return None

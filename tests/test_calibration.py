@@ -227,14 +227,16 @@ def test_held_quantities_are_invisible(sim_round_trip: dict[str, object]) -> Non
     held = sim_round_trip["held"]
     res = sim_round_trip["res"]
     assert isinstance(model, TemplateModel) and isinstance(truth, Skeleton)
-    idx = np.argwhere(held)  # type: ignore[arg-type]
-    assert len(idx) > 0
+    markers = res.report.markers  # type: ignore[attr-defined]
+    idx = [(m, a) for m, a in np.argwhere(held) if markers[m].coordinates[a] in ("not-separable", "undetermined")]  # type: ignore[arg-type]
+    assert len(idx) >= 6
     moved = truth.marker_local.copy()
     for m, a in idx[:: max(1, len(idx) // 6)]:
         moved[m, a] += 6.0
     other = calibrate_from_frames(model, _sim_frames(dataclasses.replace(truth, marker_local=moved)), write_vsk=False)
     assert other.report.after.rms_mm <= res.report.after.rms_mm + 0.25  # type: ignore[attr-defined]
     assert other.report.after.worst_rms_mm <= 1.2 + 0.2 * 6.0 + 0.5
+    assert {p.name for p in other.report.held} == {p.name for p in res.report.held}  # type: ignore[attr-defined]
 
 
 # ------------------------------------------------------------------ missing markers

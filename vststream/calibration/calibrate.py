@@ -41,7 +41,7 @@ from vststream.errors import CalibrationError
 from vststream.geometry.rotations import matrix_to_helical
 from vststream.kinematics.forward import forward
 from vststream.kinematics.tree import JointType, Skeleton
-from vststream.template.expressions import is_constant
+from vststream.template.expressions import evaluate, is_constant
 from vststream.template.model import TemplateModel
 
 FloatArray = npt.NDArray[np.float64]
@@ -63,12 +63,13 @@ class CalibrationOptions:
     """Knobs of the static calibration (defaults suit a Plug-in-Gait-like model in mm)."""
 
     noise_mm: float = 1.0  # nominal marker noise used to judge whether a quantity is determined
-    max_se_mm: float = 5.0  # hold a length whose standard error would exceed this
+    max_se_mm: float = 2.0  # hold a length whose standard error would exceed this
     max_se_rad: float = 0.1  # hold an angle whose standard error would exceed this
     rel_tol: float = 0.2  # relative size of a column's independent part below which it is held
     prior_sd_mm: float = 50.0  # weak prior of a fitted length on its template value
     prior_sd_rad: float = 0.5  # weak prior of a fitted angle on its template value
     fit_marker_coordinates: bool = True  # also fit the marker coordinates written as numbers
+    hold_zero_coordinates: bool = False  # a marker coordinate written as 0 defines the segment frame: held
     fit_static_parameters: bool = False  # StaticParameters are subject measurements: held unless True
     max_iterations: int = 60
     pose_prior_weight: float = 1.0  # scales the pose prior rows (q - MEAN) / SD
@@ -289,8 +290,12 @@ class _Problem:
         if options.fit_marker_coordinates:
             for m, mk in enumerate(model.markers):
                 for a in range(3):
-                    if is_constant(mk.position[a]):
-                        self.candidates.append(("coord", m, a))
+                    e = mk.position[a]
+                    if not is_constant(e):
+                        continue
+                    if options.hold_zero_coordinates and evaluate(e, {}) == 0.0:
+                        continue  # a definition (the marker lies on a segment axis or plane)
+                    self.candidates.append(("coord", m, a))
         self.active: list[int] = []  # indices into candidates
 
     # -- geometry
@@ -531,41 +536,42 @@ def _select(prob: _Problem, q: FloatArray) -> dict[int, str]:
         c = np.vstack([jg[f], np.zeros((nq, len(cands)))])
         proj[f] = c - uk @ (uk.T @ c)
     flat = proj.reshape(-1, len(cands))
-    held: dict[int, str] = {}
-    basis: list[FloatArray] = []
-    chosen: list[int] = []
-    for k in cands:
-        if norms[k] <= 1e-9:
-            held[k] = "no-effect"
-            continue
-        v = flat[:, k].copy()
-        for _ in range(2):
-            for b in basis:
-                v -= b * float(b @ v)
-        nv = float(np.linalg.norm(v))
-        if nv <= prob.opt.rel_tol * norms[k]:
-            held[k] = "not-separable"
-            continue
-        if prob.opt.noise_mm / nv > prob.max_se(k):
-            held[k] = "undetermined"
-            continue
-        basis.append(v / nv)
-        chosen.append(k)
-    # the greedy test is optimistic for early columns: prune until every SE is within bounds
-    while chosen:
+    pruned: set[int] = set()
+    for _round in range(len(cands) + 1):
+        held: dict[int, str] = {k: "undetermined" for k in pruned}
+        basis: list[FloatArray] = []
+        chosen: list[int] = []
+        for k in cands:
+            if k in pruned:
+                continue
+            if norms[k] <= 1e-9:
+                held[k] = "no-effect"
+                continue
+            v = flat[:, k].copy()
+            for _ in range(2):
+                for b in basis:
+                    v -= b * float(b @ v)
+            nv = float(np.linalg.norm(v))
+            if nv <= prob.opt.rel_tol * norms[k]:
+                held[k] = "not-separable"
+                continue
+            if prob.opt.noise_mm / nv > prob.max_se(k):
+                held[k] = "undetermined"
+                continue
+            basis.append(v / nv)
+            chosen.append(k)
+        # the greedy test is optimistic for early columns: drop the lowest-priority column whose
+        # standard error (with every chosen column) is out of bounds, then choose again (a column
+        # held because of the dropped one may now be the better choice)
+        if not chosen:
+            break
         a = flat[:, chosen]
-        try:
-            cov = np.linalg.inv(a.T @ a)
-        except np.linalg.LinAlgError:
-            cov = np.linalg.pinv(a.T @ a)
+        cov = np.linalg.pinv(a.T @ a)
         se = prob.opt.noise_mm * np.sqrt(np.clip(np.diag(cov), 0.0, None))
-        ratio = se / np.array([prob.max_se(k) for k in chosen])
-        bad = np.flatnonzero(ratio > 1.0)
+        bad = np.flatnonzero(se > np.array([prob.max_se(k) for k in chosen]))
         if bad.size == 0:
             break
-        drop = chosen[int(bad[-1])]  # the lowest-priority offender
-        held[drop] = "undetermined"
-        chosen.remove(drop)
+        pruned.add(chosen[int(bad[-1])])
     prob.active = chosen
     return held
 

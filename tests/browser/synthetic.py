@@ -130,21 +130,41 @@ def model_marker(poses: dict[str, tuple[Vec, Quat]], name: str) -> Vec:
     return add(p, rotate(q, local))
 
 
-def hello(*, marker_positions: bool = True) -> dict[str, Any]:
-    subject: dict[str, Any] = {
-        "name": "Test",
-        "segments": [{"name": n, "parent": parent} for n, (parent, _) in SEGMENTS.items()],
-        "markers": list(MARKERS),
-        "sticks": STICKS,
-    }
-    if marker_positions:
-        subject["marker_positions"] = {n: {"segment": s, "position": list(p)} for n, (s, p) in MARKERS.items()}
-    return {"type": "hello", "version": 1, "server": "synthetic test recording", "subjects": [subject]}
+SECOND_SUBJECT = "Test2"
+SECOND_ORIGIN: Vec = (0.0, 1500.0, 0.0)
 
 
-def frame(i: int, *, rate_hz: float, first_frame: int = 1000) -> dict[str, Any]:
+def hello(*, marker_positions: bool = True, subjects: int = 1) -> dict[str, Any]:
+    out = []
+    for name in ["Test", SECOND_SUBJECT][:subjects]:
+        subject: dict[str, Any] = {
+            "name": name,
+            "segments": [{"name": n, "parent": parent} for n, (parent, _) in SEGMENTS.items()],
+            "markers": list(MARKERS),
+            "sticks": STICKS,
+        }
+        if marker_positions:
+            subject["marker_positions"] = {n: {"segment": s, "position": list(p)} for n, (s, p) in MARKERS.items()}
+        out.append(subject)
+    return {"type": "hello", "version": 1, "server": "synthetic test recording", "subjects": out}
+
+
+def frame(i: int, *, rate_hz: float, first_frame: int = 1000, subjects: int = 1) -> dict[str, Any]:
     t_s = i / rate_hz
-    poses = poses_at(t_s)
+    out = [_subject(i, t_s, "Test", (0.0, 0.0, 0.0))]
+    if subjects > 1:
+        out.append(_subject(i, t_s + 0.4, SECOND_SUBJECT, SECOND_ORIGIN))
+    t_capture = T0_US + round(i * 1e6 / rate_hz)
+    stages = {"ingest": 40 + i % 7, "label": 120 + (i * 13) % 40, "solve": 210 + (i * 29) % 90, "publish": 30}
+    total = sum(stages.values())
+    return {
+        "type": "frame", "frame": first_frame + i, "t_capture_us": t_capture, "t_publish_us": t_capture + total,
+        "latency_us": {**stages, "total": total}, "subjects": out, "unlabeled": [list(g) for g in GHOSTS],
+    }
+
+
+def _subject(i: int, t_s: float, subject: str, origin: Vec) -> dict[str, Any]:
+    poses = poses_at(t_s, origin=origin)
     markers: dict[str, list[float] | None] = {}
     for k, name in enumerate(MARKERS):
         seg = MARKERS[name][0]
@@ -158,23 +178,16 @@ def frame(i: int, *, rate_hz: float, first_frame: int = 1000) -> dict[str, Any]:
         markers[name] = [round(m[0] + jitter, 3), round(m[1] - jitter, 3), round(m[2] + jitter, 3)]
     segments = {n: {"p": [round(c, 3) for c in p], "q": [round(c, 6) for c in q], "occluded": n == OCCLUDED_SEGMENT}
                 for n, (p, q) in poses.items()}
-    t_capture = T0_US + round(i * 1e6 / rate_hz)
-    stages = {"ingest": 40 + i % 7, "label": 120 + (i * 13) % 40, "solve": 210 + (i * 29) % 90, "publish": 30}
-    total = sum(stages.values())
-    return {
-        "type": "frame", "frame": first_frame + i, "t_capture_us": t_capture, "t_publish_us": t_capture + total,
-        "latency_us": {**stages, "total": total},
-        "subjects": [{"name": "Test", "quality": 0.97, "segments": segments, "markers": markers, "residual_mm": 1.3}],
-        "unlabeled": [list(g) for g in GHOSTS],
-    }
+    quality = 0.97 if subject == "Test" else 0.55
+    return {"name": subject, "quality": quality, "segments": segments, "markers": markers, "residual_mm": 1.3}
 
 
 def write_recording(path: Path, *, frames: int = 600, rate_hz: float = 120.0, with_hello: bool = True,
-                    marker_positions: bool = True) -> Path:
+                    marker_positions: bool = True, subjects: int = 1) -> Path:
     """Write a .jsonl recording of ``frames`` frames at ``rate_hz``; returns ``path``."""
     with path.open("wb") as f:
         if with_hello:
-            f.write(orjson.dumps(hello(marker_positions=marker_positions)) + b"\n")
+            f.write(orjson.dumps(hello(marker_positions=marker_positions, subjects=subjects)) + b"\n")
         for i in range(frames):
-            f.write(orjson.dumps(frame(i, rate_hz=rate_hz)) + b"\n")
+            f.write(orjson.dumps(frame(i, rate_hz=rate_hz, subjects=subjects)) + b"\n")
     return path

@@ -358,3 +358,28 @@ def test_touch_one_finger_orbits_two_fingers_zoom(page: Any, take: Path, process
     _settle(page)
     assert spread() > 1.5 * s0
     assert page.evaluate("vstViewer.selected") is None   # gestures are not clicks
+
+
+def test_two_subjects_each_with_quality_and_their_missing_markers(page: Any, tmp_path: Path,
+                                                                  processes: list[ServerProcess],
+                                                                  artifacts: Path) -> None:
+    take = synthetic.write_recording(tmp_path / "two.jsonl", frames=240, subjects=2)
+    srv = _view(take, "--paused").start()
+    processes.append(srv)
+    page.goto(srv.url)
+    page.wait_for_function("() => new Set(vstViewer.markerStates().map((m) => m.subject)).size === 3",
+                           timeout=WAIT_MS)   # Test, Test2 and the unlabeled points (subject null)
+    page.wait_for_function("() => document.getElementById('subjects').children.length === 2", timeout=WAIT_MS)
+    page.wait_for_function("() => document.getElementById('missing').textContent.includes('Test2:RTOE')",
+                           timeout=WAIT_MS)
+    rows = page.eval_on_selector_all("#subjects .subject", "(rows) => rows.map((r) => r.textContent)")
+    assert rows[0].startswith("Test") and "quality 0.97" in rows[0]
+    assert rows[1].startswith("Test2") and "quality 0.55" in rows[1]
+    assert page.get_attribute("#subjects .subject:nth-child(2) span:nth-child(2)", "class") == "q-bad"
+    a = page.evaluate("vstViewer.screenPositionOf('LASI', 'Test')")
+    b = page.evaluate("vstViewer.screenPositionOf('LASI', 'Test2')")
+    assert math.hypot(a["x"] - b["x"], a["y"] - b["y"]) > 50
+    page.mouse.click(b["x"], b["y"])
+    page.wait_for_function("() => document.getElementById('info').textContent.includes('subject  Test2')",
+                           timeout=WAIT_MS)
+    page.screenshot(path=str(artifacts / "viewer-two-subjects.png"))

@@ -208,3 +208,31 @@ def main() -> None:  # pragma: no cover - prints the figures for docs/convention
 
 if __name__ == "__main__":  # pragma: no cover
     main()
+
+
+NEXUS2 = sorted(p.name for p in (SHARED_DATA / "vst" / "pyCGM2").glob("*.vst")) if SHARED_DATA.exists() else []
+
+
+@pytest.mark.parametrize("rel", [*(f"pyCGM2/{n}" for n in NEXUS2), "pyCGM2-official/PlugInGait_LowerBody_Ai.vst"])
+def test_nexus2_templates_stand_upright_at_zero_state(rel: str) -> None:
+    """No calibrated trial matches these templates: check plausibility. The root PRE-ORIENTATION
+    (-0, 2.221441, 2.221441) read as a helical vector turns the segments' Y-up frames to world Z up
+    (read as Euler XYZ angles it would tilt the subject by ~50°)."""
+    skel = compile(load(shared_data(f"vst/{rel}")))
+    q = np.zeros(skel.n_dof)
+    poses = forward(skel, q)
+    up = poses.seg2world_R[0, 0] @ np.array([0.0, 1.0, 0.0])
+    np.testing.assert_allclose(up, [0.0, 0.0, 1.0], atol=1e-5)
+    z = {n: poses.markers[0, i, 2] for i, n in enumerate(skel.marker_names)}
+    for side in "LR":
+        assert z[f"{side}ASI"] > z[f"{side}KNE"] > z[f"{side}ANK"] > min(z[f"{side}HEE"], z[f"{side}TOE"]), z
+    floor = min(z.values())
+    assert 700.0 < z["LASI"] - floor < 1200.0
+    if "LFHD" in z:
+        assert 1400.0 < z["LFHD"] - floor < 2000.0
+        assert max(z, key=lambda n: z[n]) in {"LFHD", "RFHD", "LBHD", "RBHD"}
+    lr = poses.markers[0, skel.marker_index("LASI")] - poses.markers[0, skel.marker_index("RASI")]
+    assert abs(lr[2]) < 30.0 and np.hypot(lr[0], lr[1]) > 150.0  # ASIS side by side, level
+    # every marker sits near its segment (within 0.6 m of the segment origin)
+    seg_origin = poses.seg2world_t[0, skel.marker_segment]
+    assert np.all(np.linalg.norm(poses.markers[0] - seg_origin, axis=1) < 600.0)

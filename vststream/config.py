@@ -117,6 +117,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
                             lambda v: None if 1 <= v <= 1000 else "must be from 1 to 1000"),
         "restart_sources": Key(bool, True, "reopen a source that fails or ends, with a capped backoff"),
     },
+    "calibration": {
+        "seconds": Key((int, float), 0, "calibrate every subject from this many seconds of live input at start "
+                       "(the subject standing still), then switch to it; 0 = off", _non_negative),
+        "output_dir": Key(str, ".", "where the calibrated subject files (<subject>.vsk) are written"),
+    },
     "health": {
         "stale_after_s": Key((int, float), 2.0, "/healthz answers 503 when no frame arrived for this long", _positive),
     },

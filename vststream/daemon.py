@@ -18,10 +18,12 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from vststream.config import DEMO_MODEL, Config, parse_host_port
 from vststream.errors import ConfigError, VstStreamError
+from vststream.frames import PoseFrame
 from vststream.kinematics.tree import Skeleton
 from vststream.metrics import Registry
 from vststream.pipeline.runner import Pipeline, Processor, Route, SourceSlot
@@ -51,8 +53,11 @@ class Subject:
     skeleton: Skeleton
 
 
-def load_subjects(models: Sequence[str]) -> list[Subject]:
-    """Load and compile every model; ``"demo"`` is the bundled demo subject."""
+def load_subjects(models: Sequence[str], templates: dict[str, Any] | None = None) -> list[Subject]:
+    """Load and compile every model; ``"demo"`` is the bundled demo subject.
+
+    ``templates``, when given, receives subject name -> template model (for calibration).
+    """
     from vststream import kinematics, template
 
     out: list[Subject] = []
@@ -60,6 +65,8 @@ def load_subjects(models: Sequence[str]) -> list[Subject]:
         model = template.load_demo() if m == DEMO_MODEL else template.load(m)
         skel = kinematics.compile(model)
         out.append(Subject(name=skel.name, skeleton=skel))
+        if templates is not None:
+            templates[skel.name] = model
     names = [s.name for s in out]
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
@@ -103,6 +110,33 @@ def default_source_factory(url: str) -> Callable[[], Source]:
     return make
 
 
+#: Most frames collected per subject for a live calibration.
+MAX_CALIBRATION_COLLECT = 20_000
+
+
+class _CalibrationTap(Publisher):
+    """Collects each subject's labeled markers (model order, NaN = unseen) while ``collecting``."""
+
+    def __init__(self, names: Sequence[str]) -> None:
+        super().__init__()
+        self.frames: dict[str, list[Any]] = {n: [] for n in names}
+        self.collecting = True
+
+    async def open(self) -> None:
+        pass
+
+    async def close(self) -> None:
+        pass
+
+    def publish(self, frame: PoseFrame) -> None:
+        if not self.collecting:
+            return
+        for s in frame.subjects:
+            got = self.frames.get(s.name)
+            if got is not None and len(got) < MAX_CALIBRATION_COLLECT and s.quality > 0:
+                got.append(s.markers.copy())
+
+
 class Daemon:
     def __init__(
         self,
@@ -125,6 +159,9 @@ class Daemon:
         self.publishers: list[Publisher] = []
         self._started = time.monotonic()
         self._remotes: list[RemoteProcessor] = []
+        self._templates: dict[str, Any] = {}
+        self._skeletons: dict[str, Skeleton] = {}
+        self._calibration_tap: _CalibrationTap | None = None
 
     # -- health ----------------------------------------------------------------------------
 
@@ -239,11 +276,15 @@ class Daemon:
                     loop.remove_signal_handler(sig)
 
     async def _run(self) -> int:
-        subjects = load_subjects(self.cfg.get("", "models"))
+        subjects = load_subjects(self.cfg.get("", "models"), self._templates)
+        self._skeletons = {s.name: s.skeleton for s in subjects}
         if self.cfg.get("pipeline", "processing") != "inline":
             # the solver thread holds the GIL in its Python parts: hand it back to the loop often
             sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         self._build_publishers(subjects)
+        if float(self.cfg.get("calibration", "seconds")) > 0:
+            self._calibration_tap = _CalibrationTap([s.name for s in subjects])
+            self.publishers.append(self._calibration_tap)
         pipeline = self._build_pipeline(subjects)
         self.pipeline = pipeline
         topo = pipeline.topology() or [topology_of(s.skeleton) for s in subjects]
@@ -258,8 +299,13 @@ class Daemon:
             async with asyncio.TaskGroup() as tg:
                 tasks = pipeline.start(tg)
                 lag = tg.create_task(self._loop_lag_probe(), name="loop-lag")
+                calib = None
+                if self._calibration_tap is not None:
+                    calib = tg.create_task(self._calibrate(subjects), name="calibration")
                 await self.stop_event.wait()
                 lag.cancel()
+                if calib is not None:
+                    calib.cancel()
                 log.info("stopping sources")
                 pipeline.stop_sources()
                 _, pending = await asyncio.wait(tasks, timeout=DRAIN_TIMEOUT_S)
@@ -278,6 +324,53 @@ class Daemon:
                     log.exception("closing publisher %s", type(p).__name__)
         log.info("stopped: %d frames published", pipeline.frames_out)
         return 0
+
+    async def _calibrate(self, subjects: Sequence[Subject]) -> None:
+        """Collect ``calibration.seconds`` of live input, calibrate each subject, save it, switch to it."""
+        tap = self._calibration_tap
+        pipeline = self.pipeline
+        assert tap is not None and pipeline is not None
+        seconds = float(self.cfg.get("calibration", "seconds"))
+        out_dir = Path(self.cfg.get("calibration", "output_dir"))
+        log.info("calibration: the subject(s) should stand still; collecting %.1f s of frames", seconds)
+        await asyncio.sleep(seconds)
+        tap.collecting = False
+        from vststream.calibration.calibrate import calibrate_from_frames
+        from vststream.errors import CalibrationError
+
+        for s in subjects:
+            frames = tap.frames.get(s.name, [])
+            if not frames:
+                log.error("calibration of %s: no frame with the subject found in %.1f s; keeping the model", s.name, seconds)
+                continue
+            skel = self._skeletons[s.name]
+            try:
+                result = await asyncio.to_thread(
+                    calibrate_from_frames, self._templates[s.name], frames,
+                    marker_names=skel.marker_names, subject=s.name,
+                )
+            except (CalibrationError, VstStreamError) as exc:
+                log.error("calibration of %s failed: %s; keeping the model", s.name, exc)
+                continue
+            path = out_dir / f"{s.name}.vsk"
+            try:
+                await asyncio.to_thread(path.write_bytes, result.vsk_bytes)
+            except OSError as exc:
+                log.error("calibration of %s: cannot write %s: %s", s.name, path, exc)
+            new_skel = result.skeleton
+            called = await pipeline.call_processors("replace_subject", s.name, new_skel)
+            if not called:
+                log.error("calibration of %s: the processor cannot switch models live", s.name)
+                continue
+            self._skeletons[s.name] = new_skel
+            if self.websocket is not None:
+                self.websocket.marker_positions[s.name] = marker_positions_of(new_skel)
+            topo = [topology_of(sk) for sk in self._skeletons.values()]
+            for p in self.publishers:
+                p.set_topology(topo)
+            log.info("calibration of %s: %d frames, saved %s, now live\n%s",
+                     s.name, len(frames), path, result.report.format())
+            self.announce(f"vststream: calibrated {s.name} -> {path}")
 
     async def _loop_lag_probe(self) -> None:
         """How late the event loop wakes a 10 ms timer: the cost of everything else sharing the loop."""

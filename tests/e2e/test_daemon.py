@@ -340,3 +340,36 @@ def test_json_logs_and_default_sim_source() -> None:
     assert logs and all({"ts", "level", "logger", "msg"} <= set(rec) for rec in logs)
     assert any("SIGTERM" in rec["msg"] for rec in logs)
     assert any(line.startswith("vststream: websocket ws://127.0.0.1:") for line in out.splitlines())
+
+
+def test_live_calibration_saves_and_switches(tmp_path: Path) -> None:
+    """``serve --calibrate 1`` with a standing subject: a subject file is written and streaming goes on."""
+    from vststream import template
+
+    d = DaemonProcess("--source", "sim://?scenario=neutral", "--calibrate", "1",
+                      env={"VSTSTREAM_CALIBRATION_OUTPUT_DIR": str(tmp_path)})
+    vsk = tmp_path / "Demo.vsk"
+    try:
+        d.wait_listening()
+
+        async def watch() -> tuple[int, int]:
+            hellos = frames_after = 0
+            async with connect(d.url, compression=None) as ws:
+                for _ in range(200_000):
+                    m = orjson.loads(await asyncio.wait_for(ws.recv(), 30))
+                    if m["type"] == "hello":
+                        hellos += 1
+                    elif m["type"] == "frame" and hellos >= 2:
+                        frames_after += 1
+                        if frames_after >= 20:
+                            break
+            return hellos, frames_after
+
+        hellos, frames_after = asyncio.run(asyncio.wait_for(watch(), 150))
+    finally:
+        code, out = d.stop()
+    assert code == 0, out
+    assert hellos >= 2 and frames_after >= 20  # a new hello for the calibrated model, then frames
+    assert vsk.is_file() and f"calibrated Demo -> {vsk}" in out
+    model = template.load(vsk)
+    assert len(model.markers) == 39

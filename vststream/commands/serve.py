@@ -25,6 +25,9 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--udp-out", action="append", metavar="HOST:PORT", help="send UDP pose datagrams (repeatable)")
     parser.add_argument("--token", help="require this bearer token from WebSocket clients")
     parser.add_argument("--record", metavar="DIR", help="record raw input (.vstm) and solved output (.jsonl)")
+    parser.add_argument("--calibrate", type=float, metavar="SECONDS",
+                        help="collect SECONDS of live input with the subject standing still, calibrate, save "
+                        "<subject>.vsk (calibration.output_dir) and switch to it without a restart")
     parser.add_argument("--log-format", choices=["text", "json"], help="log format (json for services)")
     parser.add_argument("--log-level", choices=["debug", "info", "warning", "error"], help="log level")
 
@@ -49,6 +52,8 @@ def cli_overrides(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
         put("websocket", "token", args.token)
     if args.record:
         put("record", "directory", args.record)
+    if args.calibrate is not None:
+        put("calibration", "seconds", args.calibrate)
     if args.log_format:
         put("", "log_format", args.log_format)
     if args.log_level:

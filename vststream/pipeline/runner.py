@@ -358,6 +358,22 @@ class Pipeline:
             if pending is not None:
                 pending[2].cancel()
 
+    async def call_processors(self, method: str, *args: object) -> int:
+        """Call ``method(*args)`` on every route's processor that has it, in that route's worker
+        thread (so it never runs during a frame); returns how many were called."""
+        loop = asyncio.get_running_loop()
+        n = 0
+        for i, r in enumerate(self.routes):
+            fn = getattr(r.processor, method, None)
+            if fn is None:
+                continue
+            if self._executors:
+                await loop.run_in_executor(self._executors[i], fn, *args)
+            else:
+                fn(*args)
+            n += 1
+        return n
+
     def shutdown_executors(self) -> None:
         for ex in self._executors:
             ex.shutdown(wait=False, cancel_futures=True)

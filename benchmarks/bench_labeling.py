@@ -8,8 +8,8 @@ Prints, per subject: correct / wrong / missed % of visible markers, false labels
 (a segment with visible markers none labeled correctly for >= 0.1 s), recovered, unrecovered,
 time to recover p50/p99, marker RMS vs truth against the noise floor sqrt(D / M_visible) * noise,
 segment orientation error mean / p99 (deg), and the labeler's counters. Frames before
-``--settle`` (default 0.5 s, the boot window) are left out of the pose errors but not of the
-labeling figures.
+``--settle`` (default 0.5 s, the boot window, whose own target is "labeled within 0.5 s") are
+left out of the pose errors and of the first labeling line; the second line counts every frame.
 """
 
 from __future__ import annotations
@@ -40,6 +40,9 @@ def run(name: str, frames: int, seed: int, settle_s: float) -> dict[str, object]
     proc = FrameProcessor(subjects, rate_hz=cfg.rate_hz)
     scores = [SubjectScore(n_segments=skel.n_segments, marker_segment=skel.marker_segment,
                            loss_frames=max(1, round(0.1 * cfg.rate_hz))) for _ in subjects]
+    scores_all = [SubjectScore(n_segments=skel.n_segments, marker_segment=skel.marker_segment,
+                               loss_frames=max(1, round(0.1 * cfg.rate_hz))) for _ in subjects]
+    perm = list(range(len(subjects)))
     settle = int(settle_s * cfg.rate_hz)
     n_vis = 0.0
     n_pose = 0
@@ -48,10 +51,19 @@ def run(name: str, frames: int, seed: int, settle_s: float) -> dict[str, object]
         f = sim.frame(i)
         pf = proc.process(f.to_marker_frame())
         labs = proc.last_labels
+        if i == settle:
+            # the same model twice: which body a subject booted on is arbitrary; fixed once here
+            perm = []
+            for lab in labs:
+                owners = f.point_subject[lab[lab >= 0]]
+                owners = owners[owners >= 0]
+                perm.append(int(np.bincount(owners).argmax()) if owners.size else len(perm))
         for k, sc in enumerate(scores):
-            sc.add_labels(labs[k], wanted_points(f.point_subject, f.point_marker, k, skel.n_markers))
+            want = wanted_points(f.point_subject, f.point_marker, perm[k], skel.n_markers)
+            scores_all[k].add_labels(labs[k], want)
             if i >= settle:
-                tr = f.subjects[k]
+                sc.add_labels(labs[k], want)
+                tr = f.subjects[perm[k]]
                 sp = pf.subjects[k]
                 model = forward(skel, sp.q).markers[0]
                 sc.add_pose(model[tr.visible], tr.markers[tr.visible], sp.seg2world_R, tr.seg2world_R)
@@ -59,7 +71,7 @@ def run(name: str, frames: int, seed: int, settle_s: float) -> dict[str, object]
                 n_pose += 1
     wall = time.perf_counter() - t0
     floor = noise_floor_mm(cfg.noise_mm, skel.n_dof, n_vis / max(n_pose, 1))
-    return {"preset": name, "frames": frames, "wall_s": wall, "floor_mm": floor, "scores": scores,
+    return {"preset": name, "frames": frames, "wall_s": wall, "floor_mm": floor, "scores": scores, "scores_all": scores_all,
             "stats": proc.stats, "rate": cfg.rate_hz}
 
 
@@ -74,8 +86,11 @@ def report(res: dict[str, object]) -> None:
         rec = np.array(sc.recovery_frames, dtype=float) / rate * 1000.0
         rec_txt = f"{np.percentile(rec, 50):.0f}/{np.percentile(rec, 99):.0f} ms" if rec.size else "-"
         floor = float(res["floor_mm"])  # type: ignore[arg-type]
-        print(f"  subject {k}: correct {s['correct_pct']:.3f} %  wrong {s['wrong_pct']:.3f} %  missed {s['missed_pct']:.3f} %"
-              f"  false labels {int(s['false_labels'])}")
+        a = res["scores_all"][k].summary()  # type: ignore[index]
+        print(f"  subject {k}: after the boot window: correct {s['correct_pct']:.3f} %  wrong {s['wrong_pct']:.3f} %"
+              f"  missed {s['missed_pct']:.3f} %  false labels {int(s['false_labels'])}")
+        print(f"    all frames (boot included): correct {a['correct_pct']:.3f} %  wrong {a['wrong_pct']:.3f} %"
+              f"  missed {a['missed_pct']:.3f} %")
         print(f"    loss events {int(s['loss_events'])}, recovered {int(s['recovered'])}, unrecovered {int(s['unrecovered'])},"
               f" time to recover p50/p99 {rec_txt}")
         print(f"    marker RMS vs truth {s['marker_rms_mm']:.2f} mm (noise floor {floor:.2f} mm,"

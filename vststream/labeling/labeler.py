@@ -67,6 +67,8 @@ class LabelerConfig:
     #: round 2: sigma floor and factor on a marker's residual RMS history.
     sigma_tight_mm: float = 3.0
     resid_factor: float = 2.5
+    #: and a floor of this factor times the subject's running fit RMS.
+    subject_rms_factor: float = 1.5
     #: round 2 widening for markers unseen for a while (re-acquisition), per unseen frame, cap.
     reacq_growth_mm: float = 2.0
     reacq_cap_mm: float = 30.0
@@ -138,6 +140,7 @@ class _Track:
     groups: list[tuple[int, IntArray]] = field(default_factory=list)  # rigid marker groups (reacquire.py)
     dof_segment: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (D,) owning segment
     group_mask: BoolArray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))  # (G, M)
+    rms_ema: float = 0.0  # running fit RMS of the subject (mm)
     pair_a: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # marker pairs on one rigid body
     pair_b: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     pair_d: FloatArray = field(default_factory=lambda: np.zeros(0))  # their model distance (mm)
@@ -468,10 +471,11 @@ class Labeler:
     # -- helpers --------------------------------------------------------------------------
     def _tight_sigma(self, t: _Track, m: IntArray) -> FloatArray:
         cfg = self.config
-        s: FloatArray = np.maximum(
-            np.maximum(cfg.sigma_tight_mm, t.base_sigma[m]), cfg.resid_factor * np.sqrt(t.resid_ms[m])
-        )
-        return np.minimum(s, 4.0 * cfg.sigma_tight_mm + t.base_sigma[m])
+        # floor: the subject's own fit RMS (a model that fits its data to 8 mm needs wider gates than
+        # the simulator's 1 mm, for every marker, including those never labeled yet)
+        floor = np.maximum(np.maximum(cfg.sigma_tight_mm, t.base_sigma[m]), cfg.subject_rms_factor * t.rms_ema)
+        s: FloatArray = np.maximum(floor, cfg.resid_factor * np.sqrt(t.resid_ms[m]))
+        return np.minimum(s, np.maximum(4.0 * cfg.sigma_tight_mm + t.base_sigma[m], floor))
 
     def _round2_sigma(self, t: _Track, m: IntArray) -> FloatArray:
         cfg = self.config
@@ -578,6 +582,9 @@ class Labeler:
         t.seg_lost |= t.has_markers & ~seen & (min_miss + gap >= self.config.reacq_after_frames)
         res = np.asarray(fit.residuals, dtype=np.float64)
         upd = lm & np.isfinite(res)
+        if upd.any():
+            rms = float(np.sqrt(np.mean(np.minimum(res[upd] ** 2, 900.0))))
+            t.rms_ema = rms if t.rms_ema == 0.0 else 0.95 * t.rms_ema + 0.05 * rms
         t.resid_ms[upd] = 0.95 * t.resid_ms[upd] + 0.05 * np.minimum(res[upd] ** 2, 400.0)
         t.miss[lm] = 0
         t.miss[~lm] += gap
@@ -664,5 +671,7 @@ class Labeler:
         t.miss[:] = np.where(lm, 0, 10**6)
         t.seg_lost[:] = False
         t.predictor.reset(np.asarray(fit.q, dtype=np.float64), np.asarray(fit.model_markers, dtype=np.float64))
+        rms = float(fit.rms_mm)
+        t.rms_ema = min(rms, 20.0) if np.isfinite(rms) else 0.0
         self.stats["boots"] += 1
         t.booted_once = True

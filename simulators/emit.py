@@ -8,11 +8,14 @@
     python simulators/emit.py --transport can --interface slcan --pty   # prints "slcan device: /dev/pts/N"
     python simulators/emit.py --transport can --interface virtual --channel ch0
     python simulators/emit.py --record take.vstm --frames 2000
+    python simulators/emit.py --transport udp --to 127.0.0.1:9000 --preset realistic --subjects 2
+        [--occlusion-mode random|bursty] [--ghosts-near N] [--soft-tissue MM]
 
-Frames come from ``vststream.sim`` (``--model`` a .vst/.vsk or the bundled demo, ``--scenario``
-neutral|walk|rom|kicks|boot|two) or, with ``--scenario synthetic``,
-from a small deterministic point cloud (``synthetic_frames``) that tests recompute to check what
-arrived. ``--fast`` sends as fast as the transport takes (capture times still 1/rate apart).
+Frames come from ``vststream.sim`` (``--model`` a .vst/.vsk, several separated by commas, or the
+bundled demo; ``--scenario`` neutral|walk|rom|kicks|boot|two; ``--preset`` a ``vststream.sim.PRESETS``
+name whose settings the options given override) or, with ``--scenario synthetic``, from a small
+deterministic point cloud (``synthetic_frames``) that tests recompute to check what arrived.
+``--fast`` sends as fast as the transport takes (capture times still 1/rate apart).
 """
 
 from __future__ import annotations
@@ -54,6 +57,9 @@ class EmitFrame:
     t_capture_us: int
     ids: np.ndarray | None = None
     truth: dict[str, Any] = field(default_factory=dict)
+    #: One ready line for the ``--truth`` file (the simulator's ``truth_json``); None = built from
+    #: ``frame``, ``t_capture_us``, ``points`` and ``truth``.
+    truth_line: bytes | None = None
 
 
 #: Makes frame i (0-based). Swap it to send anything: tests pass their own.
@@ -88,34 +94,81 @@ def synthetic_frames(
     return make
 
 
-def sim_frames(args: argparse.Namespace, start_us: int) -> FrameSource:
-    """Frames from ``vststream.sim``: ``--model`` (a .vst/.vsk, default the bundled demo), ``--scenario``,
-    ``--noise``, ``--occlusion``, ``--ghosts``, ``--seed``; ``--truth`` gets ``sim.truth_record`` per frame."""
-    from vststream import kinematics, template
-    from vststream.errors import VstStreamError
-    from vststream.sim import SimConfig, Simulator, truth_record
+#: Simulator settings used when neither the option nor ``--preset`` gives one (the issue-3 CLI).
+SIM_DEFAULTS: dict[str, Any] = {
+    "scenario": "walk",
+    "rate_hz": 240.0,
+    "noise_mm": 1.0,
+    "occlusion": 0.1,
+    "ghosts": 3,
+    "seed": 1,
+}
+#: argparse destination -> ``SimConfig`` field, for the options that pass through to the simulator.
+SIM_OPTIONS: dict[str, str] = {
+    "scenario": "scenario",
+    "rate": "rate_hz",
+    "noise": "noise_mm",
+    "occlusion": "occlusion",
+    "ghosts": "ghosts",
+    "seed": "seed",
+    "occlusion_mode": "occlusion_mode",
+    "ghosts_near": "ghosts_near",
+    "soft_tissue": "soft_tissue_mm",
+    "subjects": "subjects",
+}
 
+
+def sim_config(args: argparse.Namespace, start_us: int = 0) -> Any:
+    """The ``SimConfig`` the options ask for: ``--preset`` (``vststream.sim.preset``) or the
+    defaults above, then every simulator option that was given. ``frames`` is left endless (the
+    count is the emitter's, ``frame_count``). A bad value exits with the simulator's message."""
+    from vststream.errors import VstStreamError
+    from vststream.sim import SimConfig, preset
+
+    given = {
+        f: getattr(args, dest) for dest, f in SIM_OPTIONS.items() if getattr(args, dest, None) is not None
+    }
+    if "scenario" in given:
+        given["scenario"] = str(given["scenario"]).strip().lower()
     try:
-        model = template.load_demo() if args.model in (None, "demo") else template.load(args.model)
-        skel = kinematics.compile(model)
-        cfg = SimConfig(
-            scenario=args.scenario,
-            rate_hz=args.rate,
-            noise_mm=args.noise,
-            occlusion=args.occlusion,
-            ghosts=args.ghosts,
-            seed=args.seed,
-            t0_us=start_us,
-        )
+        if getattr(args, "preset", None):
+            return preset(args.preset, **{**given, "frames": None, "t0_us": start_us})
+        return SimConfig(**{**SIM_DEFAULTS, **given, "t0_us": start_us})
     except VstStreamError as exc:
         raise SystemExit(f"emit.py: {exc}") from exc
-    simulator = Simulator(skel, cfg)
+
+
+def frame_count(args: argparse.Namespace) -> int:
+    """Frames to send: ``--frames``, else the preset's count, else 0 (until interrupted)."""
+    if args.frames is not None:
+        return int(args.frames)
+    if getattr(args, "preset", None) and args.scenario != "synthetic":
+        from vststream.sim import PRESETS
+
+        return PRESETS[args.preset].frames or 0
+    return 0
+
+
+def sim_frames(args: argparse.Namespace, start_us: int) -> FrameSource:
+    """Frames from ``vststream.sim``: ``--model`` (.vst/.vsk paths separated by commas, default the
+    bundled demo) and ``sim_config(args)``; with ``--truth`` each frame carries ``sim.truth_json``."""
+    from vststream.errors import VstStreamError
+    from vststream.sim import Simulator, load_model, truth_json
+
+    cfg = sim_config(args, start_us)
+    try:
+        simulator = Simulator(load_model(args.model), cfg)
+    except (VstStreamError, OSError) as exc:
+        raise SystemExit(f"emit.py: {exc}") from exc
+    with_truth = bool(args.truth)
 
     def make(i: int) -> EmitFrame:
         f = simulator.frame(i)
         ids = f.to_marker_frame(with_ids=True).ids if args.ids else None
-        truth = truth_record(f) if args.truth else {}
-        return EmitFrame(points=f.points, frame=f.frame, t_capture_us=f.t_capture_us, ids=ids, truth=truth)
+        line = truth_json(f) if with_truth else None
+        return EmitFrame(
+            points=f.points, frame=f.frame, t_capture_us=f.t_capture_us, ids=ids, truth_line=line
+        )
 
     return make
 
@@ -332,8 +385,11 @@ def stream(
     fast: bool,
     truth_path: str | None = None,
 ) -> int:
-    """Send ``n_frames`` (0 = until interrupted) paced at ``rate_hz`` unless ``fast``; returns frames sent."""
-    truth = open(truth_path, "w") if truth_path else None  # noqa: SIM115
+    """Send ``n_frames`` (0 = until interrupted) paced at ``rate_hz`` unless ``fast``; returns frames sent.
+
+    ``truth_path`` gets one JSON line per frame sent: the frame's ``truth_line`` (the simulator's
+    ``truth_json``) or, for other sources, frame, capture time, points and ``truth``."""
+    truth = open(truth_path, "wb") if truth_path else None  # noqa: SIM115
     sent = 0
     t0 = time.monotonic()
     try:
@@ -344,13 +400,16 @@ def stream(
                     time.sleep(delay)
             sender.send(f)
             if truth is not None:
-                row = {
-                    "frame": f.frame,
-                    "t_capture_us": f.t_capture_us,
-                    "points": f.points.tolist(),
-                    **f.truth,
-                }
-                truth.write(json.dumps(row) + "\n")
+                if f.truth_line is not None:
+                    truth.write(f.truth_line)
+                else:
+                    row = {
+                        "frame": f.frame,
+                        "t_capture_us": f.t_capture_us,
+                        "points": f.points.tolist(),
+                        **f.truth,
+                    }
+                    truth.write(json.dumps(_jsonable(row)).encode() + b"\n")
             sent += 1
     finally:
         if truth is not None:
@@ -373,19 +432,41 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--channel", default="ch0")
     p.add_argument("--bitrate", type=int, default=None)
     p.add_argument("--record", metavar="TAKE.vstm", help="write a .vstm recording instead of sending")
-    p.add_argument("--model", default=None)
+    from vststream.sim import PRESETS, SCENARIOS
+
     p.add_argument(
-        "--scenario", default="walk", help="simulator scenario, or 'synthetic' for a plain point cloud"
+        "--model", default=None, help="a .vst/.vsk, several separated by commas (default: the demo)"
+    )
+    p.add_argument(
+        "--preset",
+        choices=list(PRESETS),
+        default=None,
+        help="a named simulator configuration (vststream.sim.PRESETS); the options given override it,"
+        " and its frame count applies unless --frames is given",
+    )
+    p.add_argument(
+        "--scenario",
+        default=None,
+        help=f"simulator scenario ({'|'.join(SCENARIOS)}; default walk or the preset's),"
+        " or 'synthetic' for a plain point cloud",
     )
     p.add_argument("--points", type=int, default=40, help="points per frame (synthetic scenario)")
-    p.add_argument("--ids", action="store_true", help="send point ids (synthetic scenario)")
-    p.add_argument("--rate", type=float, default=240.0)
+    p.add_argument("--ids", action="store_true", help="send marker ids (as a labeled source would)")
+    p.add_argument("--rate", type=float, default=None, help="Hz (default 240 or the preset's)")
     p.add_argument("--fast", action="store_true", help="do not pace; capture times stay 1/rate apart")
-    p.add_argument("--frames", type=int, default=0, help="frames to send (0 = until interrupted)")
-    p.add_argument("--noise", type=float, default=1.0)
-    p.add_argument("--occlusion", type=float, default=0.1)
-    p.add_argument("--ghosts", type=int, default=3)
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument(
+        "--frames", type=int, default=None, help="frames to send (0 = until interrupted, the default)"
+    )
+    p.add_argument("--noise", type=float, default=None, help="mm, sd per axis (default 1.0 or the preset's)")
+    p.add_argument("--soft-tissue", type=float, default=None, help="mm RMS soft-tissue offsets (default 0)")
+    p.add_argument(
+        "--occlusion", type=float, default=None, help="fraction hidden (default 0.1 or the preset's)"
+    )
+    p.add_argument("--occlusion-mode", choices=["random", "bursty"], default=None, help="default bursty")
+    p.add_argument("--ghosts", type=int, default=None, help="ghosts per frame anywhere (default 3)")
+    p.add_argument("--ghosts-near", type=int, default=None, help="ghosts per frame near markers (default 0)")
+    p.add_argument("--subjects", type=int, default=None, help="subjects made from one model (default 1)")
+    p.add_argument("--seed", type=int, default=None, help="default 1")
     p.add_argument("--truth", metavar="truth.jsonl", default=None)
     p.add_argument("--start-us", type=int, default=None, help="capture time of frame 0 (default: now)")
     p.add_argument(
@@ -418,17 +499,23 @@ def make_sender(args: argparse.Namespace, start_us: int) -> Sender:
 
 def run(args: argparse.Namespace, source: FrameSource | None = None) -> int:
     start_us = now_us() if args.start_us is None else args.start_us
+    rate_hz = float(args.rate if args.rate is not None else SIM_DEFAULTS["rate_hz"])
     if source is None:
         if args.scenario == "synthetic":
+            if args.preset:
+                raise SystemExit("emit.py: --preset is for the simulator, not --scenario synthetic")
+            seed = int(args.seed if args.seed is not None else SIM_DEFAULTS["seed"])
             source = synthetic_frames(
-                n_points=args.points, seed=args.seed, rate_hz=args.rate, start_us=start_us, with_ids=args.ids
+                n_points=args.points, seed=seed, rate_hz=rate_hz, start_us=start_us, with_ids=args.ids
             )
         else:
+            rate_hz = sim_config(args, start_us).rate_hz
             source = sim_frames(args, start_us)
+    n_frames = frame_count(args)
     sender = make_sender(args, start_us)
     try:
         sent = stream(
-            sender, source, n_frames=args.frames, rate_hz=args.rate, fast=args.fast, truth_path=args.truth
+            sender, source, n_frames=n_frames, rate_hz=rate_hz, fast=args.fast, truth_path=args.truth
         )
         linger = getattr(sender, "linger", None)
         if linger is not None:

@@ -174,3 +174,120 @@ def test_serial_device_transport_writes_framed_messages() -> None:
     frames = [vstm.decode(m) for m in msgs]
     assert [f.frame for f in frames if isinstance(f, vstm.Decoded)] == list(range(20))
     assert dec.counters.resyncs == 0
+
+
+# -- the simulator's options pass through ------------------------------------------------------------
+
+
+def test_without_a_preset_the_issue_3_defaults_hold() -> None:
+    from vststream.sim import SimConfig
+
+    args = emit.build_parser().parse_args(["--transport", "udp"])
+    assert emit.sim_config(args, 77) == SimConfig(
+        scenario="walk", rate_hz=240.0, noise_mm=1.0, occlusion=0.1, ghosts=3, seed=1, t0_us=77
+    )
+    assert emit.frame_count(args) == 0
+
+
+def test_preset_then_the_options_given_override_it() -> None:
+    from vststream.sim import PRESETS, preset
+
+    argv = ["--preset", "realistic", "--occlusion-mode", "random", "--ghosts-near", "4"]
+    argv += [
+        "--soft-tissue",
+        "2.5",
+        "--subjects",
+        "2",
+        "--noise",
+        "0.5",
+        "--seed",
+        "9",
+        "--scenario",
+        "Kicks",
+    ]
+    cfg = emit.sim_config(emit.build_parser().parse_args(argv), 1234)
+    assert cfg == preset(
+        "realistic",
+        occlusion_mode="random",
+        ghosts_near=4,
+        soft_tissue_mm=2.5,
+        subjects=2,
+        noise_mm=0.5,
+        seed=9,
+        scenario="kicks",
+        frames=None,
+        t0_us=1234,
+    )
+    real = PRESETS["realistic"]  # what was not given stays the preset's
+    assert (cfg.reflections, cfg.ghost_persist_ms, cfg.ghosts, cfg.occlusion) == (
+        real.reflections,
+        real.ghost_persist_ms,
+        real.ghosts,
+        real.occlusion,
+    )
+
+
+def test_preset_frame_count_applies_unless_frames_is_given() -> None:
+    from vststream.sim import PRESETS
+
+    parse = emit.build_parser().parse_args
+    assert emit.frame_count(parse(["--preset", "boot"])) == PRESETS["boot"].frames == 120
+    assert emit.frame_count(parse(["--preset", "boot", "--frames", "0"])) == 0
+    assert emit.frame_count(parse(["--preset", "target", "--frames", "7"])) == 7
+
+
+def test_bad_simulator_options_exit_with_the_simulators_message() -> None:
+    import pytest
+
+    parse = emit.build_parser().parse_args
+    with pytest.raises(SystemExit, match=r"sim\.subjects"):
+        emit.sim_config(parse(["--subjects", "0"]))
+    with pytest.raises(SystemExit, match=r"sim\.ghosts_near"):
+        emit.sim_config(parse(["--preset", "target", "--ghosts-near", "-1"]))
+    with pytest.raises(SystemExit, match="--preset is for the simulator"):
+        emit.run(parse(["--record", "x.vstm", "--scenario", "synthetic", "--preset", "boot"]))
+    with pytest.raises(SystemExit) as ei:  # argparse: not a preset name
+        parse(["--preset", "nosuchpreset"])
+    assert ei.value.code == 2
+    with pytest.raises(SystemExit) as ei:
+        parse(["--occlusion-mode", "sometimes"])
+    assert ei.value.code == 2
+
+
+def test_emitter_sends_what_the_preset_and_options_make_with_truth_json(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    from tests.test_sources_contract import EMIT
+    from vststream.sim import PRESETS, Simulator, load_model, preset, truth_json
+
+    take, truth = tmp_path / "two.vstm", tmp_path / "truth.jsonl"
+    cmd = [sys.executable, str(EMIT), "--record", str(take), "--preset", "realistic", "--subjects", "2"]
+    cmd += ["--occlusion-mode", "random", "--ghosts-near", "3", "--soft-tissue", "2", "--seed", "5"]
+    cmd += ["--frames", "40", "--fast", "--start-us", "1000", "--truth", str(truth), "--ids"]
+    subprocess.run(cmd, check=True, timeout=120, capture_output=True)
+    cfg = preset(
+        "realistic",
+        subjects=2,
+        occlusion_mode="random",
+        ghosts_near=3,
+        soft_tissue_mm=2.0,
+        seed=5,
+        frames=None,
+        t0_us=1000,
+    )
+    assert cfg.reflections == PRESETS["realistic"].reflections > 0
+    sim = Simulator(load_model(None), cfg)
+    msgs = list(recording.iter_recording(take))
+    lines = truth.read_bytes().splitlines(keepends=True)
+    assert len(msgs) == len(lines) == 40
+    for i in range(40):
+        f = sim.frame(i)
+        d = vstm.decode(msgs[i])
+        assert isinstance(d, vstm.Decoded) and d.frame == f.frame and d.t_capture_us == f.t_capture_us
+        np.testing.assert_array_equal(d.points, f.points.astype(np.float32).astype(np.float64))
+        assert d.ids is not None
+        np.testing.assert_array_equal(d.ids, f.to_marker_frame(with_ids=True).ids)
+        assert lines[i] == truth_json(f)  # the simulator's own truth line, byte for byte
+    row = json.loads(lines[7])
+    assert len(row["subjects"]) == 2 and row["n_ghosts"] == sim.frame(7).n_ghosts

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import threading
 from typing import Any
 
@@ -31,10 +32,14 @@ CYCLE_FRAMES = 480   # precomputed poses, replayed in a cycle with rising frame 
 class LiveTestServer:
     """``with LiveTestServer(rate_hz=240) as srv: srv.url``; stops its thread on exit."""
 
-    def __init__(self, *, rate_hz: float = 240.0, marker_positions: bool = True) -> None:
+    def __init__(self, *, rate_hz: float = 240.0, marker_positions: bool = True, extra_ghosts: int = 0) -> None:
         self.rate_hz = rate_hz
         self.hello_text = orjson.dumps(synthetic.hello(marker_positions=marker_positions)).decode()
         self.frames = [synthetic.frame(i, rate_hz=rate_hz) for i in range(CYCLE_FRAMES)]
+        # extra unlabeled points spread over a 6 m x 6 m x 2 m volume (a cloud the size of a busy capture)
+        for i, f in enumerate(self.frames):
+            f["unlabeled"] += [[round(3000.0 * math.sin(k * 1.7 + i * 0.01), 1), round(3000.0 * math.cos(k * 2.3), 1),
+                                round(1000.0 + 1000.0 * math.sin(k * 0.9), 1)] for k in range(extra_ghosts)]
         self.received: list[dict[str, Any]] = []
         self.port = 0
         self._loop: asyncio.AbstractEventLoop | None = None

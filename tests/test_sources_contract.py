@@ -1,9 +1,9 @@
 """One contract for every source: real transports, the emitter in another process where it can be.
 
 Each case delivers >= 99.9 % of 2 000 frames, in order, with positions equal to what was sent
-(within the CAN quantisation). The simulator source joins this suite from its own helper's tests
-through ``CASES`` if it wants to; here: UDP, serial (pty), CAN virtual (in process), CAN slcan (pty,
-emulator in another process), C3D replay, .vstm replay of an emitter recording.
+(within the CAN quantisation): the simulator in process (``sim://``, unpaced), UDP, serial (pty),
+CAN virtual (in process), CAN slcan (pty, emulator in another process), C3D replay, .vstm replay of
+an emitter recording.
 """
 
 from __future__ import annotations
@@ -112,6 +112,23 @@ def stop(proc: subprocess.Popen[str]) -> None:
 
 
 @contextlib.asynccontextmanager
+async def sim_case(tmp_path: Path) -> AsyncIterator[Case]:
+    """The simulator source against a simulator of its own: noise, bursty occlusion (the point
+    count varies), ghosts anywhere and near markers, shuffled order; unpaced (``realtime=0``)."""
+    from vststream.sim import SimConfig, Simulator, load_model
+
+    url = f"sim://?scenario=walk&noise=1&occlusion=0.1&ghosts=3&ghosts_near=2&seed={SEED}&realtime=0"
+    cfg = SimConfig(scenario="walk", noise_mm=1.0, occlusion=0.1, ghosts=3, ghosts_near=2, seed=SEED)
+    reference = Simulator(load_model(None), cfg)
+
+    def expected(f: MarkerFrame) -> np.ndarray:
+        return reference.frame(f.frame - cfg.first_frame).points
+
+    async with open_source(url) as src:
+        yield Case(source=src, expected=expected, tolerance_mm=0.0)
+
+
+@contextlib.asynccontextmanager
 async def udp_case(tmp_path: Path) -> AsyncIterator[Case]:
     src = open_source("udp://127.0.0.1:0?queue=4096")
     async with src:
@@ -190,6 +207,7 @@ async def vstm_case(tmp_path: Path) -> AsyncIterator[Case]:
 
 
 CASES = {
+    "sim": sim_case,
     "udp": udp_case,
     "serial-pty": serial_case,
     "can-virtual": can_virtual_case,

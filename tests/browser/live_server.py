@@ -28,12 +28,32 @@ GAP_FRAMES = 5
 DROPPED_NOTICE = 7
 CYCLE_FRAMES = 480   # precomputed poses, replayed in a cycle with rising frame numbers
 
+# Malformed messages a broken or hostile server might send (``junk=True``): 8 text messages the page
+# must count as bad, and 6 frames with broken fields it must survive, plus one binary message.
+JUNK_BAD = 8
+JUNK_TEXT = [
+    "not json", "[1, 2, 3]", "42", "null", '"frame"', '{"type": "weird"}', "{", '{"type": 5}',
+    '{"type": "frame"}',
+    '{"type": "frame", "frame": "x", "subjects": "Test", "unlabeled": 3, "latency_us": {"total": "fast"}}',
+    '{"type": "frame", "frame": 1, "subjects": [null, 1, {"name": 5}, {"name": "Test", "segments": [], "markers": 7}]}',
+    '{"type": "frame", "frame": 2, "subjects": [{"name": "Test", "quality": "good", "segments": {"Pelvis":'
+    ' {"p": ["a", 0, 0], "q": [0, 0, 0]}, "LFemur": null}, "markers": {"LASI": [1, 2], "RASI": "x"}}],'
+    ' "unlabeled": [[1, 2], null, "p", [1e308, 1, 1]]}',
+    '{"type": "frame", "frame": 3, "subjects": [{"name": "Ghost", "segments": {"A": {"p": [0, 0, 0],'
+    ' "q": [0, 0, 0, 1]}}, "markers": {"m": [0, 0, 0]}}]}',
+    '{"type": "dropped", "count": "many"}',
+    '{"type": "hello", "subjects": [{"name": "Test", "segments": "none", "markers": null,'
+    ' "sticks": [[1, 2, 3]], "marker_positions": {"LASI": {"segment": 3}}}]}',
+]
+
 
 class LiveTestServer:
     """``with LiveTestServer(rate_hz=240) as srv: srv.url``; stops its thread on exit."""
 
-    def __init__(self, *, rate_hz: float = 240.0, marker_positions: bool = True, extra_ghosts: int = 0) -> None:
+    def __init__(self, *, rate_hz: float = 240.0, marker_positions: bool = True, extra_ghosts: int = 0,
+                 junk: bool = False) -> None:
         self.rate_hz = rate_hz
+        self.junk = junk
         self.hello_text = orjson.dumps(synthetic.hello(marker_positions=marker_positions)).decode()
         self.frames = [synthetic.frame(i, rate_hz=rate_hz) for i in range(CYCLE_FRAMES)]
         # extra unlabeled points spread over a 6 m x 6 m x 2 m volume (a cloud the size of a busy capture)
@@ -107,6 +127,10 @@ class LiveTestServer:
                     number += GAP_FRAMES
                 if i == 10:
                     await ws.send(orjson.dumps({"type": "dropped", "count": DROPPED_NOTICE}).decode())
+                if self.junk and i == 20:
+                    for text in JUNK_TEXT:
+                        await ws.send(text)
+                    await ws.send(b"\x00\x01binary")
         except ConnectionClosed:
             pass
         finally:

@@ -18,7 +18,7 @@ import pytest
 
 from tests.browser import synthetic
 from tests.browser.conftest import ServerProcess
-from tests.browser.live_server import DROPPED_NOTICE, GAP_FRAMES, LiveTestServer
+from tests.browser.live_server import DROPPED_NOTICE, GAP_FRAMES, JUNK_BAD, LiveTestServer
 from tests.browser.png import read_png
 
 pytestmark = pytest.mark.browser
@@ -383,3 +383,17 @@ def test_two_subjects_each_with_quality_and_their_missing_markers(page: Any, tmp
     page.wait_for_function("() => document.getElementById('info').textContent.includes('subject  Test2')",
                            timeout=WAIT_MS)
     page.screenshot(path=str(artifacts / "viewer-two-subjects.png"))
+
+
+def test_garbage_from_the_server_is_counted_and_the_page_keeps_drawing(page: Any) -> None:
+    """Broken messages and fields never throw (the page fixture fails on any JavaScript error)."""
+    with LiveTestServer(rate_hz=120.0, junk=True) as srv:
+        page.goto(srv.url)
+        page.wait_for_function(f"() => vstViewer.messagesBad >= {JUNK_BAD} + 1", timeout=WAIT_MS)   # + the binary one
+        n = _wait_frames(page, 0)
+        _wait_frames(page, n + 30)
+        assert page.evaluate("vstViewer.connected") is True
+        # a good frame after the junk (and after a broken hello without marker positions) draws again
+        page.wait_for_function("() => vstViewer.markerStates().filter((m) => m.subject === 'Test').length > 20",
+                               timeout=WAIT_MS)
+        assert page.evaluate("vstViewer.screenPositionOf('LASI', 'Test')") is not None

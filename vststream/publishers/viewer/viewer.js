@@ -794,6 +794,7 @@
     get mode() { return st.mode; },
     get paused() { return isPaused(); },
     get dropped() { return st.serverDropped + st.gapDropped; },
+    get messagesBad() { return st.messagesBad; },
     get draws() { return st.drawCount; },
     get replay() { return Object.assign({}, st.replay); },
     get selected() { return st.selected ? Object.assign({}, st.selected) : null; },

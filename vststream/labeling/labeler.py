@@ -348,18 +348,22 @@ class Labeler:
                     self.stats["wrong_ids"] += int(bad.size)
                     claimed2[lab[bad]] = False
                     lab[bad] = -1
-        keep_forced: dict[int, BoolArray] = {}
+        # unambiguous round-1 labels stand (the residual test after the fit is as tight as the
+        # round-2 gate); round 2 re-assigns the ambiguous and unlabeled markers only
+        used1: dict[int, IntArray] = {}
         rows_s = []
         rows_m = []
         for i in tracked:
             f = forced_l[i]
             lab = labels[i]
             kf = (lab >= 0) & (f is not None) & (lab == (f if f is not None else -2))
-            keep_forced[i] = kf
-            lab[~kf] = -1
+            keep = kf | ((lab >= 0) & ~amb1[i])
+            lab[~keep] = -1
+            used1[i] = lab.copy()
+            claimed2[lab[keep]] = True
             rows_s.append(i)
-            rows_m.append(np.flatnonzero(~kf))
-        if tracked and n:
+            rows_m.append(np.flatnonzero(~keep))
+        if tracked and n and sum(m.size for m in rows_m):
             pred_rows = np.concatenate(
                 [np.asarray(fits1[i].model_markers)[m] for i, m in zip(rows_s, rows_m, strict=True)]
             )
@@ -398,9 +402,12 @@ class Labeler:
         for i in tracked:
             t = self.tracks[i]
             lab = labels[i]
-            ts = time.perf_counter_ns()
-            fit = self._fit_labels(t, lab, points, np.asarray(fits1[i].q), cfg.iterations_round2)
-            solve_ns += time.perf_counter_ns() - ts
+            if np.array_equal(lab, used1[i]) and (forced_l[i] is None):
+                fit = fits1[i]  # round 2 changed nothing: the first fit stands
+            else:
+                ts = time.perf_counter_ns()
+                fit = self._fit_labels(t, lab, points, np.asarray(fits1[i].q), cfg.iterations_round2)
+                solve_ns += time.perf_counter_ns() - ts
             sig = self._tight_sigma(t, np.arange(t.skel.n_markers))
             limit = np.maximum(cfg.reject_sigma * sig, cfg.reject_floor_mm)
             # residual-based rejection, worst first: one bad label spreads residual over its chain,

@@ -99,9 +99,13 @@ def test_depth_and_length_bounds() -> None:
     with pytest.raises(ExpressionError, match="nested deeper"):
         parse_expression("(" * (MAX_EXPRESSION_DEPTH + 1) + "1" + ")" * (MAX_EXPRESSION_DEPTH + 1))
     with pytest.raises(ExpressionError, match="nested deeper"):
-        parse_expression("-" * 2000 + "1")
+        parse_expression("-" * 100 + "1")
     with pytest.raises(ExpressionError, match="longer than"):
         parse_expression("1+" * 5000 + "1")
+    with pytest.raises(ExpressionError, match="more than 400 tokens"):
+        parse_expression("1+" * 2000 + "1")  # would recurse 2000 deep in evaluate
+    long_ok = parse_expression("1+" * 150 + "1")
+    assert evaluate(long_ok, {}) == 151.0 and str(long_ok)
 
 
 def test_names_and_printing_round_trip() -> None:

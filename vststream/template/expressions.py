@@ -34,6 +34,9 @@ from vststream.errors import ExpressionError
 MAX_EXPRESSION_CHARS = 4096
 #: Deepest nesting accepted (parentheses and unary operators), a bound on recursion.
 MAX_EXPRESSION_DEPTH = 64
+#: Most tokens in one expression: bounds the AST depth (left-deep operator chains) that
+#: ``evaluate`` and ``str`` recurse through. Real files use fewer than 40.
+MAX_EXPRESSION_TOKENS = 400
 
 FUNCTIONS: dict[str, Callable[[float], float]] = {
     "sin": math.sin,
@@ -164,6 +167,8 @@ class _Parser:
     def __init__(self, text: str) -> None:
         self.text = text
         self.toks = _tokens(text)
+        if len(self.toks) > MAX_EXPRESSION_TOKENS:
+            raise ExpressionError(f"expression has more than {MAX_EXPRESSION_TOKENS} tokens: {text[:80]!r}")
         self.i = 0
         self.depth = 0
 

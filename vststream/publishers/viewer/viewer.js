@@ -47,6 +47,7 @@
   const ui = {
     status: $("status"), mode: $("mode"), fps: $("fps"), drawfps: $("drawfps"), latency: $("latency"),
     dropped: $("dropped"), frameno: $("frameno"), received: $("received"), subjects: $("subjects"),
+    unlabeled: $("unlabeled"),
     missing: $("missing"), info: $("info"), pause: $("pause"), reset: $("reset"), follow: $("follow"),
     axes: $("axes"), sticks: $("sticks"), model: $("model"), threshold: $("threshold"),
     replay: $("replay"), play: $("play"), scrub: $("scrub"), speed: $("speed"), replayPos: $("replay-pos"),
@@ -161,14 +162,30 @@
       }
       const markers = Array.isArray(s.markers) ? s.markers.filter((m) => typeof m === "string") : [];
       const sticks = Array.isArray(s.sticks) ? s.sticks.filter((p) => Array.isArray(p) && p.length === 2) : [];
-      st.topo.set(s.name, { segments, markers, sticks, local });
+      st.topo.set(s.name, { segments, markers, sticks, local, tips: leafTips(segments, local) });
     }
     rebuildSubjectRows();
+  }
+  // For a segment no other segment hangs from (head, hands, feet): the mean local position of its
+  // markers, so its bone can be drawn from its joint centre to there.
+  function leafTips(segments, local) {
+    const parents = new Set();
+    for (const seg of segments.values()) if (seg.parent) parents.add(seg.parent);
+    const sums = new Map();
+    for (const { segment, position } of local.values()) {
+      if (!segments.has(segment) || parents.has(segment)) continue;
+      const acc = sums.get(segment) || [0, 0, 0, 0];
+      acc[0] += position[0]; acc[1] += position[1]; acc[2] += position[2]; acc[3] += 1;
+      sums.set(segment, acc);
+    }
+    const tips = new Map();
+    for (const [segment, a] of sums) tips.set(segment, [a[0] / a[3], a[1] / a[3], a[2] / a[3]]);
+    return tips;
   }
   function topoFor(name, fs) {
     let t = st.topo.get(name);
     if (!t) {   // a subject the hello did not announce: learn what the frame shows
-      t = { segments: new Map(), markers: [], sticks: [], local: new Map() };
+      t = { segments: new Map(), markers: [], sticks: [], local: new Map(), tips: new Map() };
       for (const seg of Object.keys(fs.segments || {})) t.segments.set(seg, { parent: null });
       t.markers = Object.keys(fs.markers || {});
       st.topo.set(name, t);
@@ -180,7 +197,7 @@
   // ---- scene: world-space primitives of one frame, rebuilt only when the shown frame changes -----
   function buildScene(frame) {
     const thr = Math.max(0, Number(ui.threshold.value) || 0);
-    const scene = { markers: [], segments: [], bones: [], sticks: [], unlabeled: [], missing: [], subjects: [] };
+    const scene = { markers: [], segments: [], bones: [], tips: [], sticks: [], missing: [], subjects: [], unlabeled: 0 };
     const subjects = Array.isArray(frame.subjects) ? frame.subjects : [];
     for (const fs of subjects) {
       if (!fs || typeof fs.name !== "string") continue;
@@ -199,6 +216,11 @@
       for (const pose of poses.values()) {
         const parent = pose.parent ? poses.get(pose.parent) : null;
         if (parent) scene.bones.push({ a: parent.p, b: pose.p, occluded: pose.occluded, subject: fs.name, name: pose.name });
+        const tip = t.tips.get(pose.name);
+        if (tip) {
+          const r = rotate(pose.q, tip);
+          scene.tips.push({ a: pose.p, b: [pose.p[0] + r[0], pose.p[1] + r[1], pose.p[2] + r[2]], occluded: pose.occluded });
+        }
       }
       const names = t.markers.length ? t.markers : Object.keys(mk);
       const modelPos = new Map();
@@ -235,8 +257,10 @@
     }
     const un = Array.isArray(frame.unlabeled) ? frame.unlabeled : [];
     for (let i = 0; i < un.length; i++) {
-      if (validVec(un[i])) scene.markers.push({ subject: null, name: "unlabeled #" + i, kind: KIND_UNLABELED, p: un[i],
-                                                labeled: un[i], model: null, residual: NaN, segment: null });
+      if (!validVec(un[i])) continue;
+      scene.unlabeled++;
+      scene.markers.push({ subject: null, name: "unlabeled #" + i, kind: KIND_UNLABELED, p: un[i],
+                           labeled: un[i], model: null, residual: NaN, segment: null });
     }
     return scene;
   }
@@ -300,6 +324,14 @@
       ctx.stroke();
     }
     ctx.setLineDash([]);
+    // leaf segments: joint centre to the middle of their markers, thinner
+    if (scene.tips.length) {
+      ctx.lineWidth = 2;
+      ctx.strokeStyle = COLORS.bone;
+      ctx.beginPath();
+      for (const b of scene.tips) if (!b.occluded) pathLine(b.a, b.b);
+      ctx.stroke();
+    }
     // joint centres
     ctx.fillStyle = COLORS.joint;
     ctx.beginPath();
@@ -772,6 +804,7 @@
         const cls = !Number.isFinite(q) ? "" : q >= 0.9 ? "q-good" : q >= 0.6 ? "q-fair" : "q-bad";
         if (el.className !== cls) el.className = cls;
       }
+      setText(ui.unlabeled, String(scene.unlabeled));
       const miss = scene.missing;
       setText(ui.missing, miss.length ? miss.slice(0, MAX_MISSING_LISTED).join(" ") + (miss.length > MAX_MISSING_LISTED ? " …+" + (miss.length - MAX_MISSING_LISTED) : "") : "none");
     }
@@ -813,6 +846,7 @@
     },
   };
 
+  if (st.mode === "file") ui.replay.classList.remove("hidden");
   resize();
   resetView();
   setInterval(updateOverlay, OVERLAY_PERIOD_MS);

@@ -195,5 +195,8 @@ def test_url_keys_of_the_source_are_not_given_to_python_can() -> None:
     src = CanSource(SourceUrl.parse("can://virtual/x?queue=8&backoff_max=0.5&wait=1&bitrate=500000"))
     assert src.bus_kwargs == {"bitrate": 500000}
     assert src.queue_frames == 8 and src.backoff_max_s == 0.5 and src.wait
+    slcan = CanSource(SourceUrl.parse("can://slcan//dev/ttyACM0?bitrate=1000000"))
+    assert slcan.bus_kwargs == {"bitrate": 1000000, "timeout": 0.05}  # no 1 ms polling when idle
+    assert CanSource(SourceUrl.parse("can://slcan//dev/x?timeout=0.2")).bus_kwargs == {"timeout": 0.2}
     with pytest.raises(SourceError, match="backoff_max"):
         CanSource(SourceUrl.parse("can://virtual/x?backoff_max=0"))

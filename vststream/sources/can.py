@@ -9,7 +9,8 @@ URL: ``can://INTERFACE/CHANNEL?opt=value``, any python-can interface by name::
 Our own query keys: ``queue`` (frames, default 64), ``backoff_max`` (s, default 2.0), ``wait=1``
 (a bus that cannot be opened at first is waited for, as if it had just gone away, instead of
 being a ``SourceError``). Every other key goes to ``can.Bus(...)`` as a keyword argument
-(integers, floats and true/false are converted).
+(integers, floats and true/false are converted); for ``slcan`` the serial read ``timeout`` defaults
+to ``SLCAN_SERIAL_TIMEOUT_S`` instead of python-can's 1 ms.
 
 A ``can.Notifier`` in thread mode (one reader thread per bus, for every interface) feeds our own
 listener, which assembles capture frames (``CanFrameAssembler``, on that thread) and hands whole
@@ -53,6 +54,10 @@ DEFAULT_BACKOFF_MAX_S = 2.0
 READER_TIMEOUT_S = 0.05
 #: Longest wait (s) of a failed reader thread for the source to stop its notifier.
 READER_PARK_S = 10.0
+#: slcan only, unless the URL sets ``timeout``: how long one serial read waits for a byte. python-can's
+#: default (1 ms) makes an idle reader thread wake 1 000 times a second (~ 4 % of a core measured
+#: here, ~ 0.4 % with this); a byte that arrives is returned at once either way.
+SLCAN_SERIAL_TIMEOUT_S = 0.05
 
 
 def _coerce(value: str) -> object:
@@ -126,6 +131,8 @@ class CanSource(Source):
     def __init__(self, url: SourceUrl) -> None:
         super().__init__(url)
         self.interface, self.channel, self.bus_kwargs = parse_can_url(url)
+        if self.interface == "slcan":
+            self.bus_kwargs.setdefault("timeout", SLCAN_SERIAL_TIMEOUT_S)
         self.queue_frames = url.get_int("queue", DEFAULT_QUEUE_FRAMES)
         self.backoff_max_s = url.get_float("backoff_max", DEFAULT_BACKOFF_MAX_S)
         self.wait = url.get_bool("wait", False)

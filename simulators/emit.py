@@ -36,7 +36,7 @@ import tty
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -46,6 +46,9 @@ if __package__ in (None, ""):
 
 from vststream.frames import now_us
 from vststream.wire import can_frames, recording, serial_stream, vstm
+
+if TYPE_CHECKING:
+    from vststream.sim import SimConfig
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -118,7 +121,7 @@ SIM_OPTIONS: dict[str, str] = {
 }
 
 
-def sim_config(args: argparse.Namespace, start_us: int = 0) -> Any:
+def sim_config(args: argparse.Namespace, start_us: int = 0) -> SimConfig:
     """The ``SimConfig`` the options ask for: ``--preset`` (``vststream.sim.preset``) or the
     defaults above, then every simulator option that was given. ``frames`` is left endless (the
     count is the emitter's, ``frame_count``). A bad value exits with the simulator's message."""
@@ -455,18 +458,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, default=None, help="Hz (default 240 or the preset's)")
     p.add_argument("--fast", action="store_true", help="do not pace; capture times stay 1/rate apart")
     p.add_argument(
-        "--frames", type=int, default=None, help="frames to send (0 = until interrupted, the default)"
+        "--frames",
+        type=int,
+        default=None,
+        help="frames to send (0 = until interrupted; default the preset's count, else 0)",
     )
     p.add_argument("--noise", type=float, default=None, help="mm, sd per axis (default 1.0 or the preset's)")
-    p.add_argument("--soft-tissue", type=float, default=None, help="mm RMS soft-tissue offsets (default 0)")
+    p.add_argument(
+        "--soft-tissue",
+        type=float,
+        default=None,
+        help="mm RMS soft-tissue offsets (default 0 or the preset's)",
+    )
     p.add_argument(
         "--occlusion", type=float, default=None, help="fraction hidden (default 0.1 or the preset's)"
     )
-    p.add_argument("--occlusion-mode", choices=["random", "bursty"], default=None, help="default bursty")
-    p.add_argument("--ghosts", type=int, default=None, help="ghosts per frame anywhere (default 3)")
-    p.add_argument("--ghosts-near", type=int, default=None, help="ghosts per frame near markers (default 0)")
-    p.add_argument("--subjects", type=int, default=None, help="subjects made from one model (default 1)")
-    p.add_argument("--seed", type=int, default=None, help="default 1")
+    p.add_argument(
+        "--occlusion-mode", choices=["random", "bursty"], default=None, help="default bursty or the preset's"
+    )
+    p.add_argument(
+        "--ghosts", type=int, default=None, help="ghosts per frame anywhere (default 3 or the preset's)"
+    )
+    p.add_argument(
+        "--ghosts-near",
+        type=int,
+        default=None,
+        help="ghosts per frame near markers (default 0 or the preset's)",
+    )
+    p.add_argument(
+        "--subjects", type=int, default=None, help="subjects made from one model (default 1 or the preset's)"
+    )
+    p.add_argument("--seed", type=int, default=None, help="default 1 or the preset's")
     p.add_argument("--truth", metavar="truth.jsonl", default=None)
     p.add_argument("--start-us", type=int, default=None, help="capture time of frame 0 (default: now)")
     p.add_argument(

@@ -118,8 +118,6 @@ def test_reinitialisation_after_disappearing(demo: Skeleton) -> None:
     assert back_at is not None and back_at - gone[-1] <= BOOT_FRAMES, back_at
 
 
-@pytest.mark.xfail(strict=True, reason="known failure (measured 91.6 % correct, 5.6 % wrong for one subject): at boot a "
-                   "subject's hand takes the neighbour's wrist markers and keeps them; see benchmarks/bench_labeling.py")
 def test_two_subjects_close_together(demo: Skeleton) -> None:
     """Same model twice, 1 m apart, walking side by side: no point claimed twice (checked every
     frame in _run), both tracked, losses recovered."""

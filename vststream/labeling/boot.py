@@ -70,6 +70,10 @@ class BootConfig:
     search_tol_mm: float = 20.0
     #: an ICP boot labeling this fraction of min(points, markers) is taken without the cluster search.
     good_enough_fraction: float = 0.9
+    #: with more than crowd_factor × M points, the ICP refinement keeps the points within
+    #: body_window × the reference's horizontal radius of the chosen body centre.
+    crowd_factor: float = 1.3
+    body_window: float = 1.6
     #: rigid-cluster candidates tried for the root, and label-and-fit passes per candidate.
     cluster_candidates: int = 6
     cluster_passes: int = 4
@@ -344,7 +348,7 @@ def _boot_icp(
         return None
     refs = [skel.zero_state(), *references]
     hz = [a for a in range(3) if a != cfg.up_axis]
-    best: tuple[float, FloatArray, FloatArray, FloatArray] | None = None
+    best: tuple[float, FloatArray, FloatArray, FloatArray, float, FloatArray] | None = None
     for q_ref in refs:
         q_home = q_ref.copy()
         r = free_root(skel)
@@ -362,7 +366,7 @@ def _boot_icp(
         if r < 0:
             cost, rot, trans = _icp(ref, points, np.eye(3), np.zeros(3), cfg)
             if best is None or cost < best[0]:
-                best = (cost, rot, trans, q_home)
+                best = (cost, rot, trans, q_home, radius, c0)
             continue
         for centre in body_centres(points, radius, cfg):
             for h in range(cfg.n_headings):
@@ -370,10 +374,30 @@ def _boot_icp(
                 trans0 = centre - rot0 @ c0
                 cost, rot, trans = _icp(ref, points, rot0, trans0, cfg)
                 if best is None or cost < best[0]:
-                    best = (cost, rot, trans, q_home)
+                    best = (cost, rot, trans, q_home, radius, c0)
     if best is None or not np.isfinite(best[0]):
         return None
-    cost, rot, trans, q_home = best
+    cost, rot, trans, q_home, radius, c0 = best
+    if k > cfg.crowd_factor * m:
+        # more points than one body (a neighbour, ghosts): refine on the points around this body only,
+        # so its limbs cannot take a neighbour's markers
+        centre = rot @ c0 + trans
+        near = np.sum((points[:, hz] - centre[hz]) ** 2, axis=1) <= (cfg.body_window * radius) ** 2
+        idx = np.flatnonzero(near)
+        if idx.size >= need:
+            res = _refine_icp(skel, solver, points[idx], cfg, q_home, rot, trans, need, cost)
+            if res is None:
+                return None
+            lab = np.where(res.labels >= 0, idx[np.maximum(res.labels, 0)], -1).astype(np.int64)
+            return BootResult(labels=lab, fit=res.fit, cost=res.cost, n_labeled=res.n_labeled)
+    return _refine_icp(skel, solver, points, cfg, q_home, rot, trans, need, cost)
+
+
+def _refine_icp(
+    skel: Skeleton, solver: SolverLike, points: FloatArray, cfg: BootConfig, q_home: FloatArray, rot: FloatArray,
+    trans: FloatArray, need: int, cost: float,
+) -> BootResult | None:
+    m = skel.n_markers
     q = move_root(skel, q_home, rot, trans)
     x = forward(skel, q).markers[0]
     labels = np.full(m, -1, dtype=np.int64)

@@ -74,6 +74,8 @@ class LabelerConfig:
     reacq_cap_mm: float = 30.0
     #: a marker unseen this many frames is re-acquired only unambiguously and rigidly consistent.
     reacq_after_frames: int = 3
+    #: partly labeled rigid groups are re-searched every this many frames (staggered per group).
+    audit_frames: int = 12
     #: a one-marker segment is re-acquired by the search only this close to its prediction (mm).
     single_search_mm: float = 60.0
     #: rigidity tolerance (mm) for a re-acquired marker against labeled markers of its segment.
@@ -178,6 +180,7 @@ class Labeler:
             "absurd_points": 0,
             "segment_searches_found": 0,
             "rigid_drops": 0,
+            "audit_relabels": 0,
         }
         self._frame_index = 0
         self._last_frame: int | None = None
@@ -520,28 +523,42 @@ class Labeler:
                 lab[mk] = -1
 
     def _search_lost_segments(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray, taken: BoolArray) -> None:
+        """Search lost groups (every frame) and audit partly labeled ones (every ``audit_frames``,
+        staggered): a rigid labeling of a group with more markers than it has now replaces its labels
+        (a wrist labeled one marker off, a heel on the ankle's point)."""
         cfg = self.config
         skel = t.skel
         if not t.groups:
             return
         gmin = np.where(t.group_mask, t.miss[None, :], 10**9).min(axis=1)
-        lost = np.flatnonzero(gmin >= cfg.reacq_after_frames)
-        if lost.size == 0:
+        n_lab = (t.group_mask & (lab >= 0)[None, :]).sum(axis=1)
+        size = t.group_mask.sum(axis=1)
+        lost = gmin >= cfg.reacq_after_frames
+        audit = (
+            (n_lab > 0) & (n_lab < size) & (size >= 2)
+            & ((self._frame_index + np.arange(len(t.groups))) % max(cfg.audit_frames, 1) == 0)
+        )
+        sel = np.flatnonzero(lost | audit)
+        if sel.size == 0:
             return
-        cand = [t.groups[int(g)] for g in lost]
         seg_R = np.asarray(fit.seg2world_R, dtype=np.float64)
         seg_t = np.asarray(fit.seg2world_t, dtype=np.float64)
         model = np.asarray(fit.model_markers, dtype=np.float64)
-        for s, sm in cand:
+        for g in sel:
+            s, sm = t.groups[int(g)]
             had = lab[sm].copy()
             avail = ~taken
-            avail[had[had >= 0]] = True  # the round-2 picks of this group compete in the search
+            avail[had[had >= 0]] = True  # this group's current picks compete in the search
             p = int(skel.parent[s])
             centre = skel.pre_t[s].copy() if p < 0 else seg_t[p] + seg_R[p] @ skel.pre_t[s]
             found = search_segment(centre, model[sm], points, avail, tol_mm=cfg.rigid_tol_mm,
                                    single_max_mm=cfg.single_search_mm)
             if found is None:
                 continue
+            if not lost[g] and int((found >= 0).sum()) <= int(n_lab[g]):
+                continue  # an audit keeps the current labels unless the search explains more markers
+            if not lost[g] and not np.array_equal(found[had >= 0], had[had >= 0]):
+                self.stats["audit_relabels"] += 1
             taken[had[had >= 0]] = False
             lab[sm] = found
             taken[found[found >= 0]] = True

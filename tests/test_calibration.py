@@ -357,3 +357,53 @@ def test_options_are_respected() -> None:
     model, frames = _demo_static()
     res = calibrate_from_frames(model, frames[:5], options=CalibrationOptions(fit_marker_coordinates=False), write_vsk=False)
     assert all(c != "fitted" for m in res.report.markers for c in m.coordinates)
+
+
+def _perturbed_demo() -> tuple[TemplateModel, Skeleton, dict[str, float]]:
+    model = load_demo()
+    base = model.parameter_values()
+    over = {"ThighLength": base["ThighLength"] * 1.04, "ShankLength": base["ShankLength"] * 1.04, "UpperArmLength": base["UpperArmLength"] * 1.08}
+    return model, compile(model, over), over
+
+
+def test_command_unlabeled_c3d(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    model, truth, over = _perturbed_demo()
+    frames = _sim_frames(truth, n=40)
+    perm = np.random.default_rng(0).permutation(len(model.markers))
+    static = tmp_path / "unlabeled.c3d"
+    _write_c3d(static, [f"*{i}" for i in range(len(perm))], [f[perm] for f in frames])
+    from vststream.template import demo_bytes
+
+    (tmp_path / "Demo.vst").write_bytes(demo_bytes())
+    out = tmp_path / "Bob.vsk"
+    rc = main(["calibrate", "--model", str(tmp_path / "Demo.vst"), "--static", str(static), "--unlabeled", "--output", str(out)])
+    assert rc == 0
+    assert "calibration of 'Bob'" in capsys.readouterr().out
+    values = load(out).parameter_values()
+    for k, v in over.items():
+        assert abs(values[k] - v) <= 2.0, (k, values[k], v)
+
+
+def test_command_unlabeled_vstm(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from vststream.frames import MarkerFrame
+    from vststream.template import demo_bytes
+    from vststream.wire import vstm
+    from vststream.wire.recording import RecordingWriter
+
+    _model, truth, over = _perturbed_demo()
+    frames = _sim_frames(truth, n=40)
+    rng = np.random.default_rng(1)
+    rec = tmp_path / "standing.vstm"
+    with RecordingWriter(rec, 0) as w:
+        for i, f in enumerate(frames):
+            pts = f[rng.permutation(f.shape[0])]
+            w.write(vstm.encode_frame(MarkerFrame.create(pts, frame=i, t_capture_us=i * 10_000)))
+    (tmp_path / "Demo.vst").write_bytes(demo_bytes())
+    out = tmp_path / "Carol.vsk"
+    rc = main(["calibrate", "--model", str(tmp_path / "Demo.vst"), "--static", str(rec), "--unlabeled", "--frames", "0:30", "--output", str(out)])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "30 frame(s)" in text
+    values = load(out).parameter_values()
+    for k, v in over.items():
+        assert abs(values[k] - v) <= 2.0, (k, values[k], v)

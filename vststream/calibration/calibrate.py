@@ -585,12 +585,15 @@ def calibrate_from_frames(
     options: CalibrationOptions | None = None,
     compile_fn: Compile | None = None,
     write_vsk: bool = True,
+    require_markers: bool = True,
 ) -> CalibrationResult:
     """Calibrate ``model`` from labeled static frames.
 
     frames: each an (M, 3) array in mm, world, NaN where a marker is unseen; in the model's
         marker order, or in the order of ``marker_names`` (names the model lacks are ignored).
     subject: the subject's name (default: the model's name).
+    require_markers: False treats required markers that are never seen like missing optional
+        ones (for intermediate passes, e.g. labeling and calibrating in turn).
     Raises CalibrationError when no frame is usable or required markers are never seen.
     """
     opt = options or CalibrationOptions()
@@ -625,7 +628,7 @@ def calibrate_from_frames(
     missing = [names[m] for m in range(len(names)) if not ever[m]]
     status = {m.name: m.status for m in model.markers}
     required_missing = [n for n in missing if status[n] in ("required", "")]
-    if required_missing:
+    if required_missing and require_markers:
         raise CalibrationError(
             f"the static trial lacks required marker(s) of {model.name!r}: {', '.join(required_missing)}"
         )

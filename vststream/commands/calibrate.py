@@ -21,12 +21,19 @@ import numpy.typing as npt
 
 from vststream.calibration.calibrate import CalibrationOptions, calibrate_from_frames
 from vststream.errors import CalibrationError, VstStreamError
+from vststream.kinematics.forward import forward
+from vststream.kinematics.tree import Skeleton
 from vststream.template import TemplateModel, load
 
 NAME = "calibrate"
 HELP = "calibrate a subject from a static trial: template (.vst/.vsk) + static trial -> subject .vsk"
 
 FloatArray = npt.NDArray[np.float64]
+
+#: Label-then-calibrate passes of --unlabeled before giving up on unlabeled required markers.
+UNLABELED_PASSES = 3
+#: How far from its predicted position a free point may be to complete a missing marker (mm).
+COMPLETE_GATE_MM = 60.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -45,6 +52,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--fit-static-parameters", action="store_true", help="also fit StaticParameters (subject measurements)")
     parser.add_argument("--noise-mm", type=float, default=1.0, help="nominal marker noise used to judge determinability (mm)")
+    parser.add_argument(
+        "--max-se-mm",
+        type=float,
+        default=CalibrationOptions().max_se_mm,
+        help="hold a length or marker coordinate the trial determines worse than this (mm, at --noise-mm)",
+    )
 
 
 def parse_frames(text: str | None, n: int) -> slice:
@@ -111,11 +124,6 @@ def _labeled_frames(path: Path, sel: str | None, subject: str | None) -> tuple[l
 
 def _unlabeled_frames(path: Path, sel: str | None, model: TemplateModel) -> tuple[list[FloatArray], list[str], float]:
     """Label the points with the project's labeler, then return the tracked frames."""
-    try:
-        from vststream.labeling.processor import FrameProcessor
-    except ImportError as exc:  # pragma: no cover - the labeler is part of the package
-        raise CalibrationError(f"--unlabeled needs the labeler: {exc}") from None
-    from vststream.frames import MarkerFrame
     from vststream.kinematics import compile as kcompile
 
     clouds: list[FloatArray] = []
@@ -145,17 +153,66 @@ def _unlabeled_frames(path: Path, sel: str | None, model: TemplateModel) -> tupl
     if not clouds:
         raise CalibrationError(f"{path}: no frames")
     sl = parse_frames(sel, len(clouds))
+    chosen = clouds[sl]
     skel = kcompile(model)
-    proc = FrameProcessor([(model.name, skel)], rate_hz=rate)
+    names = list(skel.marker_names)
+    required = [m.name for m in model.markers if m.status in ("required", "")]
+    # label with the template (the project's labeler); while required markers stay unlabeled
+    # (the template is too far from this person for the labeler's gates), calibrate on what was
+    # labeled, predict the missing markers from that and take the nearest free points
+    frames, used = _label(chosen, model.name, skel, rate)
+    if not frames:
+        raise CalibrationError(f"{path}: the labeler never tracked {model.name!r} in the selected frames")
+    for _pass in range(UNLABELED_PASSES):
+        seen = np.asarray(np.isfinite(np.stack(frames)).all(axis=2).any(axis=0), dtype=bool).reshape(-1)
+        if all(seen[names.index(n)] for n in required):
+            break
+        interim = calibrate_from_frames(model, frames, marker_names=names, write_vsk=False, require_markers=False)
+        q_static = np.median(interim.poses, axis=0)
+        predicted = forward(interim.skeleton, q_static).markers[0]
+        frames = [_complete(f, used[i], predicted) for i, f in enumerate(frames)]
+    return frames, list(skel.marker_names), rate
+
+
+def _complete(frame: FloatArray, cloud: FloatArray, predicted: FloatArray) -> FloatArray:
+    """Give the unlabeled markers of ``frame`` the free points of ``cloud`` nearest to where the
+    interim calibration predicts them (one point per marker, within ``COMPLETE_GATE_MM``)."""
+    from scipy.optimize import linear_sum_assignment
+
+    out = frame.copy()
+    missing = np.flatnonzero(~np.isfinite(frame).all(axis=1))
+    labeled = frame[np.isfinite(frame).all(axis=1)]
+    if missing.size == 0 or cloud.shape[0] == 0:
+        return out
+    taken = (np.abs(cloud[:, None, :] - labeled[None, :, :]).max(axis=2) == 0.0).any(axis=1) if labeled.size else np.zeros(cloud.shape[0], dtype=bool)
+    free = np.flatnonzero(~taken)
+    if free.size == 0:
+        return out
+    d = np.linalg.norm(predicted[missing][:, None, :] - cloud[free][None, :, :], axis=2)
+    cost = np.where(d <= COMPLETE_GATE_MM, d, 1e9)
+    rows, cols = linear_sum_assignment(cost)
+    for r, c in zip(rows, cols, strict=True):
+        if cost[r, c] < 1e9:
+            out[missing[r]] = cloud[free[c]]
+    return out
+
+
+def _label(clouds: list[FloatArray], name: str, skel: Skeleton, rate: float) -> tuple[list[FloatArray], list[FloatArray]]:
+    """The labeled (M, 3) frames in which the labeler tracks the subject, and their clouds."""
+    from vststream.frames import MarkerFrame
+    from vststream.labeling.processor import FrameProcessor
+
+    proc = FrameProcessor([(name, skel)], rate_hz=rate)
     frames: list[FloatArray] = []
-    for i, cloud in enumerate(clouds[sl]):
-        pf = proc.process(MarkerFrame.create(cloud, frame=i))
+    used: list[FloatArray] = []
+    for i, cloud in enumerate(clouds):
+        mf = MarkerFrame.create(cloud, frame=i)
+        pf = proc.process(mf)
         sp = pf.subjects[0]
         if sp.quality > 0 and np.isfinite(sp.markers).any():
             frames.append(np.asarray(sp.markers, dtype=np.float64))
-    if not frames:
-        raise CalibrationError(f"{path}: the labeler never tracked {model.name!r} in the selected frames")
-    return frames, list(skel.marker_names), rate
+            used.append(np.asarray(mf.points, dtype=np.float64))
+    return frames, used
 
 
 def run(args: argparse.Namespace) -> int:
@@ -172,7 +229,11 @@ def run(args: argparse.Namespace) -> int:
         if static.suffix.lower() != ".c3d":
             raise CalibrationError(f"{static}: a labeled static trial is a .c3d file (use --unlabeled for .vstm)")
         frames, labels, _ = _labeled_frames(static, args.frames, args.name)
-    opts = CalibrationOptions(noise_mm=args.noise_mm, fit_static_parameters=args.fit_static_parameters)
+    if not (args.noise_mm > 0 and args.max_se_mm > 0):
+        raise CalibrationError("--noise-mm and --max-se-mm must be positive")
+    opts = CalibrationOptions(
+        noise_mm=args.noise_mm, max_se_mm=args.max_se_mm, fit_static_parameters=args.fit_static_parameters
+    )
     result = calibrate_from_frames(model, frames, marker_names=labels, subject=subject, options=opts)
     print(result.report.format())
     try:

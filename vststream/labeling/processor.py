@@ -100,6 +100,14 @@ class FrameProcessor:
 
     @property
     def stats(self) -> dict[str, int]:
+        """Counters since start: ``frames``; ``boots`` (subjects initialised) and ``boot_attempts``;
+        ``reinits`` (a tracked subject lost, booted again); ``lost_events`` (a segment dropped because
+        its residuals blew up); ``reacquisitions`` (a segment unseen for a while labeled again);
+        ``segment_searches_found`` (lost groups found by the joint-centre search); ``audit_relabels``;
+        ``rigid_drops`` (labels breaking their rigid body's distances); ``rejected`` (labels dropped on
+        residual); ``wrong_ids`` / ``wrong_ids_caught`` (ids that failed the gate and were relabeled);
+        ``absurd_points``; ``errors`` (frames whose labeling failed internally, published at quality 0);
+        ``subjects_tracking`` (now)."""
         out = dict(self._labeler.stats)
         out["errors"] = self._errors
         out["frames"] = self._frames

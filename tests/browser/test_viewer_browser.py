@@ -260,6 +260,7 @@ def test_killed_server_shows_retrying_and_recovers(page: Any, take: Path, proces
     page.wait_for_function("() => vstViewer.connected && vstViewer.connects === 2", timeout=WAIT_MS)
     _wait_frames(page, n + 10)
     page.wait_for_function("() => document.getElementById('status').textContent === 'replay'", timeout=WAIT_MS)
+    page.wait_for_function("() => Number(document.getElementById('fps').textContent) > 0", timeout=WAIT_MS)
     page.screenshot(path=str(artifacts / "viewer-reconnected.png"))
 
 

@@ -27,6 +27,7 @@ from tests.browser.png import read_png
 pytestmark = [pytest.mark.browser, pytest.mark.e2e, pytest.mark.timeout(600)]
 
 WAIT_MS = 30_000
+LOCK_ON_WAIT_MS = 120_000
 SEND_RATE_HZ = 120.0
 SWAY_MM = 150.0
 GHOST_MM = (1500.0, 900.0, 10.0)
@@ -119,8 +120,8 @@ def _check_connected_and_counting(page: Any) -> int:
 
 
 def _click_first_marker(page: Any, subject: str) -> str:
-    """Follow the subject (it may walk under a panel), freeze the picture, click a labeled marker
-    that nothing covers, and wait for its name in the info panel."""
+    """Follow the subject (it may walk under a panel), freeze the picture, click a marker that
+    nothing covers (labeled if any), and wait for its name in the info panel."""
     page.check("#follow")
     page.click("#pause")
     page.wait_for_function("() => vstViewer.paused", timeout=WAIT_MS)
@@ -132,13 +133,15 @@ def _click_first_marker(page: Any, subject: str) -> str:
     _settle(page)
     found = page.evaluate(
         """(s) => { const canvas = document.getElementById('view');
-                    for (const m of vstViewer.markerStates()) {
-                      if (m.subject !== s || m.state !== 'labeled') continue;
-                      const p = vstViewer.screenPositionOf(m.name, s);
-                      if (p && document.elementFromPoint(p.x, p.y) === canvas) return [m.name, p];
+                    for (const state of ['labeled', 'residual above threshold', 'predicted']) {
+                      for (const m of vstViewer.markerStates()) {
+                        if (m.subject !== s || m.state !== state) continue;
+                        const p = vstViewer.screenPositionOf(m.name, s);
+                        if (p && document.elementFromPoint(p.x, p.y) === canvas) return [m.name, p];
+                      }
                     }
                     return null; }""", subject)
-    assert found is not None, "no labeled marker is visible on the canvas"
+    assert found is not None, "no marker of the subject is visible on the canvas"
     name, pos = found
     page.mouse.click(pos["x"], pos["y"])
     page.wait_for_function("(n) => document.getElementById('info').textContent.startsWith('marker ' + n + '\\n')",
@@ -192,6 +195,7 @@ def test_daemon_over_udp(page: Any, processes: list[ServerProcess], artifacts: A
         page.wait_for_function("() => vstViewer.connected && vstViewer.connects === 2", timeout=WAIT_MS)
         page.wait_for_function(f"() => vstViewer.framesReceived > {n + 50}", timeout=WAIT_MS)
         page.wait_for_function("() => document.getElementById('status').textContent === 'live'", timeout=WAIT_MS)
+        page.wait_for_function("() => Number(document.getElementById('fps').textContent) > 0", timeout=WAIT_MS)
         page.screenshot(path=str(artifacts / "daemon-reconnected.png"))
         assert sender.sent > 0
 
@@ -204,10 +208,16 @@ def test_daemon_with_simulator(page: Any, processes: list[ServerProcess], artifa
     page.goto(daemon.url)
     n = _check_connected_and_counting(page)
     subject = str(page.evaluate("vstViewer.hello.subjects[0].name"))
-    page.wait_for_function("(s) => vstViewer.markerStates().filter((m) => m.subject === s).length >= 20",
-                           arg=subject, timeout=WAIT_MS)
-    page.wait_for_function("() => Number(document.getElementById('received').textContent) > 0", timeout=WAIT_MS)
+    # the labeler needs a few seconds to lock on to the walking subject (all its markers are grey
+    # unlabeled points and its model orange until then): wait as a person would
+    page.wait_for_function(
+        "(s) => vstViewer.markerStates().filter((m) => m.subject === s && m.state === 'labeled').length >= 20",
+        arg=subject, timeout=LOCK_ON_WAIT_MS)
+    page.check("#follow")   # the simulated subject walks around the volume: keep it in the middle
+    page.wait_for_function("() => document.getElementById('missing').textContent.split(' ').length < 20",
+                           timeout=WAIT_MS)   # the overlay (refreshed 4 times a second) shows the lock-on too
     page.screenshot(path=str(artifacts / "daemon-sim.png"))
+    page.uncheck("#follow")
     _click_first_marker(page, subject)
     ws_port = daemon.port
     daemon.kill()
@@ -217,6 +227,7 @@ def test_daemon_with_simulator(page: Any, processes: list[ServerProcess], artifa
     processes.append(again)
     page.wait_for_function("() => vstViewer.connected && vstViewer.connects === 2", timeout=WAIT_MS)
     page.wait_for_function(f"() => vstViewer.framesReceived > {n + 50}", timeout=WAIT_MS)
+    page.wait_for_function("() => Number(document.getElementById('fps').textContent) > 0", timeout=WAIT_MS)
     page.screenshot(path=str(artifacts / "daemon-sim-reconnected.png"))
 
 

@@ -362,7 +362,7 @@ def test_options_are_respected() -> None:
 def _perturbed_demo() -> tuple[TemplateModel, Skeleton, dict[str, float]]:
     model = load_demo()
     base = model.parameter_values()
-    over = {"ThighLength": base["ThighLength"] * 1.04, "ShankLength": base["ShankLength"] * 1.04, "UpperArmLength": base["UpperArmLength"] * 1.08}
+    over = {"ThighLength": base["ThighLength"] * 1.12, "ShankLength": base["ShankLength"] * 1.1, "UpperArmLength": base["UpperArmLength"] * 1.1}
     return model, compile(model, over), over
 
 

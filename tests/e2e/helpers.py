@@ -6,6 +6,7 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -95,6 +96,15 @@ class DaemonProcess:
             [sys.executable, "-m", "vststream", *self.args],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=full_env, cwd=ROOT, text=True,
         )
+        # drain the output continuously so a chatty daemon never blocks on a full pipe
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._drain, daemon=True)
+        self._reader.start()
+
+    def _drain(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.append(line)
 
     @property
     def url(self) -> str:
@@ -104,8 +114,8 @@ class DaemonProcess:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
-                out = self.proc.stdout.read() if self.proc.stdout else ""
-                raise RuntimeError(f"daemon exited with {self.proc.returncode}:\n{out}")
+                self._reader.join(5)
+                raise RuntimeError(f"daemon exited with {self.proc.returncode}:\n{''.join(self.lines)}")
             try:
                 with socket.create_connection(("127.0.0.1", self.ws_port), timeout=0.2):
                     return
@@ -117,11 +127,12 @@ class DaemonProcess:
         if self.proc.poll() is None:
             self.proc.terminate()
         try:
-            out, _ = self.proc.communicate(timeout=timeout_s)
+            self.proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             self.proc.kill()
-            out, _ = self.proc.communicate()
-        return self.proc.returncode, out or ""
+            self.proc.wait()
+        self._reader.join(5)
+        return self.proc.returncode, "".join(self.lines)
 
 
 def echo_factory(skel: Skeleton) -> EchoProcessor:

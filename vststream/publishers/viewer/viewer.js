@@ -742,6 +742,10 @@
     st.replay.frames = Number.isInteger(info.frames) ? info.frames : 0;
     ui.scrub.max = String(Math.max(0, st.replay.frames - 1));
   }
+  function updateReplayPos() {
+    const n = st.replay.frames;
+    setText(ui.replayPos, (n ? st.replay.index + 1 : 0) + " / " + n + "  " + st.replay.speed + "×" + (st.replay.playing ? "" : "  paused"));
+  }
   function onReplayState(m) {
     if (Number.isInteger(m.frames)) { st.replay.frames = m.frames; ui.scrub.max = String(Math.max(0, m.frames - 1)); }
     if (Number.isInteger(m.index)) st.replay.index = m.index;
@@ -752,6 +756,7 @@
       const opt = [...ui.speed.options].find((o) => Number(o.value) === st.replay.speed);
       if (opt) ui.speed.value = opt.value;
     }
+    updateReplayPos();   // replay_state comes a few times a second: no DOM churn
     refreshButtons();
   }
 
@@ -808,10 +813,7 @@
       const miss = scene.missing;
       setText(ui.missing, miss.length ? miss.slice(0, MAX_MISSING_LISTED).join(" ") + (miss.length > MAX_MISSING_LISTED ? " …+" + (miss.length - MAX_MISSING_LISTED) : "") : "none");
     }
-    if (st.mode === "file") {
-      const n = st.replay.frames;
-      setText(ui.replayPos, (n ? st.replay.index + 1 : 0) + " / " + n + "  " + st.replay.speed + "×" + (st.replay.playing ? "" : "  paused"));
-    }
+    if (st.mode === "file") updateReplayPos();
     refreshButtons();
     if (st.selected) updateInfo();
     setStatus();

@@ -279,6 +279,9 @@ def test_live_stream_overlay_dropped_and_pause(page: Any, artifacts: Path) -> No
         page.wait_for_function("() => /gaps [1-9]/.test(document.getElementById('dropped').textContent)",
                                timeout=WAIT_MS)
         page.wait_for_function("() => Number(document.getElementById('fps').textContent) > 50", timeout=WAIT_MS)
+        # the source rate from the frame numbers is shown (its value depends on this machine's timing)
+        page.wait_for_function("() => Number(document.getElementById('sourcefps').textContent) > 0", timeout=WAIT_MS)
+        assert page.evaluate("vstViewer.sourceRate") > 0
         assert page.text_content("#status") == "live"
         page.screenshot(path=str(artifacts / "viewer-live.png"))
         # pause freezes the picture while frames keep arriving; resume follows again

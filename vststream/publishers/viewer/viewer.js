@@ -47,7 +47,7 @@
   const ui = {
     status: $("status"), mode: $("mode"), fps: $("fps"), drawfps: $("drawfps"), latency: $("latency"),
     dropped: $("dropped"), frameno: $("frameno"), received: $("received"), subjects: $("subjects"),
-    unlabeled: $("unlabeled"),
+    unlabeled: $("unlabeled"), sourcefps: $("sourcefps"),
     missing: $("missing"), info: $("info"), pause: $("pause"), reset: $("reset"), follow: $("follow"),
     axes: $("axes"), sticks: $("sticks"), model: $("model"), threshold: $("threshold"),
     replay: $("replay"), play: $("play"), scrub: $("scrub"), speed: $("speed"), replayPos: $("replay-pos"),
@@ -65,7 +65,7 @@
     latency: new Float64Array(MAX_LATENCY_SAMPLES), latencyCount: 0, latencyNext: 0,
     fpsMarks: [], drawCount: 0,
     drawMs: new Ring(STATS_SAMPLES), messageMs: new Ring(STATS_SAMPLES),
-    paused: false, dirty: true, scene: null, sceneFrame: null,
+    paused: false, dirty: true, scene: null, sceneFrame: null, sourceRate: NaN,
     topo: new Map(),        // subject name -> {segments: Map, markers: [], sticks: [], local: Map}
     replay: { frames: 0, index: 0, playing: true, speed: 1, scrubbing: false },
     reconnectAttempt: 0, retryAt: 0, retryTimer: 0, connects: 0,
@@ -762,6 +762,7 @@
 
   // ---- overlay, refreshed a few times a second -----------------------------------------------------
   let lastDrawMark = { t: performance.now(), n: 0 };
+  let sourceMark = null;   // {t, frame}: frame number seen at time t, for the source rate
   const subjectRows = new Map();
   function rebuildSubjectRows() {
     ui.subjects.replaceChildren();
@@ -787,6 +788,19 @@
     while (i < marks.length && marks[i] < now - FPS_WINDOW_MS) i++;
     if (i) marks.splice(0, i);
     setText(ui.fps, st.connected ? String(Math.round(marks.length * 1000 / FPS_WINDOW_MS)) : "0");
+    // the source's rate from the frame numbers (live): how many of its frames this page gets
+    if (st.mode === "live" && st.connected && st.lastFrameNo !== null) {
+      if (!sourceMark || now - sourceMark.t >= 2000 || st.lastFrameNo < sourceMark.frame) {
+        if (sourceMark && st.lastFrameNo >= sourceMark.frame && now > sourceMark.t) {
+          st.sourceRate = (st.lastFrameNo - sourceMark.frame) * 1000 / (now - sourceMark.t);
+        }
+        sourceMark = { t: now, frame: st.lastFrameNo };
+      }
+    } else {
+      sourceMark = null;
+      st.sourceRate = NaN;
+    }
+    setText(ui.sourcefps, Number.isFinite(st.sourceRate) ? String(Math.round(st.sourceRate)) : "–");
     const dt = now - lastDrawMark.t;
     if (dt >= 1000) { setText(ui.drawfps, String(Math.round((st.drawCount - lastDrawMark.n) * 1000 / dt))); lastDrawMark = { t: now, n: st.drawCount }; }
     if (st.latencyCount) {
@@ -829,6 +843,7 @@
     get mode() { return st.mode; },
     get paused() { return isPaused(); },
     get dropped() { return st.serverDropped + st.gapDropped; },
+    get sourceRate() { return st.sourceRate; },
     get messagesBad() { return st.messagesBad; },
     get draws() { return st.drawCount; },
     get replay() { return Object.assign({}, st.replay); },

@@ -6,9 +6,10 @@
 Frames come from the simulator's target scenario (1 mm noise, 10 % bursty occlusion, 5 ghosts per
 frame, walking at 240 Hz; ``two`` for several subjects), generated before timing. The first
 ``--warmup`` frames (boot, numba compile) are not timed. Per frame the processor's own stage times
-(``latency_us['label']``, ``latency_us['solve']``, ``time.perf_counter_ns``) and the wall time of
-``process()`` (everything: prediction, both rounds, fits, PoseFrame packing) are recorded; the
-figures are medians over ``--repeats`` runs of the whole sequence (the machine is shared).
+(``latency_us['label']``, ``latency_us['solve']``, ``time.perf_counter_ns``) and the wall and
+thread-CPU time of ``process()`` (everything: prediction, both rounds, fits, PoseFrame packing) are
+recorded; the figures are medians over ``--repeats`` runs of the whole sequence. On a shared
+machine the wall figures carry other processes' load; the CPU figures are what one core gives.
 """
 
 from __future__ import annotations
@@ -48,17 +49,22 @@ def bench(n_subjects: int, frames: int, warmup: int, repeats: int, seed: int) ->
         for f in mfs[:warmup]:
             proc.process(f)
         wall = np.empty(frames)
+        cpu = np.empty(frames)
         lab = np.empty(frames)
         sol = np.empty(frames)
         for i, f in enumerate(mfs[warmup:]):
+            c0 = time.thread_time_ns()
             t0 = time.perf_counter_ns()
             pf = proc.process(f)
             wall[i] = (time.perf_counter_ns() - t0) / 1000.0
+            cpu[i] = (time.thread_time_ns() - c0) / 1000.0
             lab[i] = pf.latency_us["label"]
             sol[i] = pf.latency_us["solve"]
         tracking = proc.stats["subjects_tracking"]
         runs.append({
             "fps": frames / (wall.sum() / 1e6),
+            "cpu_fps": frames / (cpu.sum() / 1e6),
+            "cpu_p50": float(np.percentile(cpu, 50)), "cpu_p99": float(np.percentile(cpu, 99)),
             "wall_p50": float(np.percentile(wall, 50)), "wall_p99": float(np.percentile(wall, 99)),
             "label_p50": float(np.percentile(lab, 50)), "label_p99": float(np.percentile(lab, 99)),
             "solve_p50": float(np.percentile(sol, 50)), "solve_p99": float(np.percentile(sol, 99)),
@@ -79,10 +85,13 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
     print(f"cpu count {os.cpu_count()}, load average {os.getloadavg()[0]:.2f}, frames {args.frames} x {args.repeats} repeats")
-    print("subjects markers | frames/s | process() p50/p99 us | label p50/p99 us | solve p50/p99 us | tracking")
+    print("wall = elapsed time (includes other processes on a shared machine); cpu = this thread's CPU time")
+    print("subjects markers | frames/s wall | frames/s cpu | process() wall p50/p99 us | cpu p50/p99 us"
+          " | label p50/p99 us | solve p50/p99 us | tracking")
     for ns in (int(x) for x in args.subjects.split(",")):
         r = bench(ns, args.frames, args.warmup, args.repeats, args.seed)
-        print(f"{int(r['subjects']):8d} {int(r['markers']):7d} | {r['fps']:8.0f} | {r['wall_p50']:7.0f} / {r['wall_p99']:6.0f}"
+        print(f"{int(r['subjects']):8d} {int(r['markers']):7d} | {r['fps']:13.0f} | {r['cpu_fps']:12.0f}"
+              f" | {r['wall_p50']:7.0f} / {r['wall_p99']:6.0f} | {r['cpu_p50']:6.0f} / {r['cpu_p99']:6.0f}"
               f" | {r['label_p50']:6.0f} / {r['label_p99']:6.0f} | {r['solve_p50']:6.0f} / {r['solve_p99']:6.0f}"
               f" | {int(r['tracking'])}/{int(r['subjects'])}")
     return 0

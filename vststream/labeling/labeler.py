@@ -6,7 +6,8 @@ by at most one subject):
 1. **Predict** every marker from the skeleton (damped constant velocity of the fitted pose,
    ``predict.py``); the gate sigma grows while a marker is unseen.
 2. **Round 1**: a wide gated assignment (χ²₃ 99.9 % on the Mahalanobis distance, a missing option
-   per marker, a ghost option per point); only unambiguous pairings feed the first fit.
+   per marker, a ghost option per point) of the markers seen recently; only unambiguous pairings
+   feed the first fit (and stand: round 2 re-assigns the ambiguous and unlabeled markers).
 3. **Fit** (``Solver.fit``, warm start = the predicted joint state).
 4. **Round 2**: a tight gate around the fitted model markers (sigma from each marker's own
    residual history), the same joint assignment; markers that were unseen for a while are
@@ -16,6 +17,11 @@ by at most one subject):
    dropped and the fit redone) and **loss detection** (a segment whose residuals blow up loses
    its labels and is searched for with wide gates: a counted loss event; its return is a
    counted re-acquisition).
+   Between round 2 and fit 2: every rigid group (a segment plus its Dummy-attached children)
+   whose markers have all been unseen for ``reacq_after_frames`` is searched about its joint
+   centre (``reacquire.search_segment``), partly labeled groups are audited the same way every
+   ``audit_frames`` (staggered), and labels that break their rigid body's distances are dropped
+   (``_rigid_consistency``: catches swaps). When round 2 changes nothing, the first fit stands.
 6. **Re-initialisation**: a subject with too few labeled markers for ``reinit_after_s`` goes
    back to booting (``boot.py``) from the free points, with its last pose as an extra hypothesis.
 

@@ -407,3 +407,26 @@ def test_command_unlabeled_vstm(tmp_path: Path, capsys: pytest.CaptureFixture[st
     values = load(out).parameter_values()
     for k, v in over.items():
         assert abs(values[k] - v) <= 2.0, (k, values[k], v)
+
+
+def test_joint_means_become_the_static_pose() -> None:
+    """Non-root joint MEANs are set to the fitted static pose (the subject's neutral), written to
+    the file and read back; the root keeps its MEAN and locked entries keep their lock values."""
+    model = load(shared_data("vst/cadop-pyCGM/RoboSM.vsk"))
+    frames, labels = _labeled("c3d/BTKData/PiG_Calibration-FlatFoot-One.c3d")
+    res = calibrate_from_frames(model, frames, marker_names=labels)
+    sk, tmpl = res.skeleton, compile(model)
+    back = compile(parse_bytes(res.vsk_bytes, "ANTO_M.vsk"))
+    assert np.abs(back.mean - sk.mean).max() <= 1e-9
+    root = sk.segment_index("Pelvis")
+    d0, n = int(sk.dof_start[root]), int(sk.dof_count[root])
+    assert np.array_equal(sk.mean[d0 : d0 + n], tmpl.mean[d0 : d0 + n])
+    assert np.array_equal(sk.mean[sk.dof_locked], sk.dof_lock_value[sk.dof_locked])
+    hum = sk.segment_index("LeftHumerus")
+    h0 = int(sk.dof_start[hum])
+    q = res.poses[0, h0 : h0 + 2]
+    m = sk.mean[h0 : h0 + 2]
+    assert np.all(np.abs(m) <= np.pi)
+    assert np.allclose(np.cos(m), np.cos(q)) and np.allclose(np.sin(m), np.sin(q))
+    off = calibrate_from_frames(model, frames, marker_names=labels, options=CalibrationOptions(update_mean=False), write_vsk=False)
+    assert np.array_equal(off.skeleton.mean, tmpl.mean)

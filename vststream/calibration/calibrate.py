@@ -72,6 +72,7 @@ class CalibrationOptions:
     hold_zero_coordinates: bool = False  # a marker coordinate written as 0 defines the segment frame: held
     fit_static_parameters: bool = False  # StaticParameters are subject measurements: held unless True
     max_iterations: int = 60
+    update_mean: bool = True  # non-root joint MEAN := the fitted static pose (the subject's neutral)
     pose_prior_weight: float = 1.0  # scales the pose prior rows (q - MEAN) / SD
     static_pose_sd_rad: float | None = None  # prior SD of non-root joint rotations around MEAN (the neutral pose)
 
@@ -576,6 +577,39 @@ def _select(prob: _Problem, q: FloatArray) -> dict[int, str]:
     return held
 
 
+def _canonical_state(jt: int, v: FloatArray) -> FloatArray:
+    """The same joint rotation with the smallest angles: hinge / HardySpicer angles in (-pi, pi],
+    a helical vector (Ball, Free rotation part) shortened below pi."""
+    out = v.copy()
+    if jt in (JointType.HINGE, JointType.HARDYSPICER):
+        out = (out + math.pi) % (2.0 * math.pi) - math.pi
+    elif jt in (JointType.BALL, JointType.FREE):
+        h = out[:3]
+        n = float(np.linalg.norm(h))
+        if n > math.pi:
+            k = math.floor((n + math.pi) / (2.0 * math.pi))
+            out[:3] = h * (1.0 - 2.0 * math.pi * k / n)
+    return out
+
+
+def _static_means(sk: Skeleton, q: FloatArray) -> dict[str, FloatArray]:
+    """Segment name -> the mean fitted static state of its joint, for every non-root joint with
+    DOFs (locked entries keep their lock values). Roots keep theirs: where the subject stood in the
+    room is not a property of the subject."""
+    out: dict[str, FloatArray] = {}
+    for s in range(sk.n_segments):
+        n = int(sk.dof_count[s])
+        if int(sk.parent[s]) < 0 or n == 0:
+            continue
+        d0 = int(sk.dof_start[s])
+        states = np.stack([_canonical_state(int(sk.joint_type[s]), q[f, d0 : d0 + n]) for f in range(q.shape[0])])
+        mv = states.mean(axis=0)
+        lk = sk.dof_locked[d0 : d0 + n]
+        mv[lk] = sk.dof_lock_value[d0 : d0 + n][lk]
+        out[sk.segment_names[s]] = mv
+    return out
+
+
 def calibrate_from_frames(
     model: TemplateModel,
     frames: Sequence[npt.ArrayLike],
@@ -737,11 +771,19 @@ def calibrate_from_frames(
         markers=tuple(markers),
     )
     values = model.parameter_values(theta)
+    means = _static_means(sk, q) if opt.update_mean else {}
+    if means:
+        mean = sk.mean.copy()
+        for s_name, mv in means.items():
+            si = sk.segment_index(s_name)
+            d0 = int(sk.dof_start[si])
+            mean[d0 : d0 + len(mv)] = mv
+        sk = dataclasses.replace(sk, mean=mean)
     vsk = b""
     if write_vsk:
         from vststream.calibration import vsk_writer
 
-        vsk = vsk_writer.write_vsk(model, values, sk.marker_local, subject=subj)
+        vsk = vsk_writer.write_vsk(model, values, sk.marker_local, subject=subj, joint_means=means)
     return CalibrationResult(
         model=model,
         subject=subj,

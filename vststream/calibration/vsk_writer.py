@@ -139,10 +139,13 @@ def write_vsk(
     *,
     subject: str | None = None,
     note: str | None = None,
+    joint_means: Mapping[str, npt.ArrayLike] | None = None,
 ) -> bytes:
     """The subject file for ``model`` with parameter ``values`` (every parameter, as from
     ``model.parameter_values(overrides)``) and ``marker_local`` (M, 3) mm in the model's marker
-    order (None: the positions the template gives with ``values``). Returns UTF-8 bytes."""
+    order (None: the positions the template gives with ``values``). ``joint_means``: segment name
+    -> new joint MEAN (the calibrated static pose); other joints keep the template's MEAN.
+    Returns UTF-8 bytes."""
     full = dict(model.parameter_values({p.name: values[p.name] for p in model.parameters if p.expression is None and p.name in values}))
     locals_: FloatArray
     if marker_local is None:
@@ -191,7 +194,14 @@ def write_vsk(
             ("INVERSE-POST-ORIENTATION", _nums(ip_ori, full)),
         ]
         if j.type.dof:
-            jp.append(("MEAN", _nums(j.mean, full)))
+            new_mean = None if joint_means is None else joint_means.get(s.name)
+            if new_mean is None:
+                jp.append(("MEAN", _nums(j.mean, full)))
+            else:
+                mv = np.asarray(new_mean, dtype=np.float64).reshape(-1)
+                if mv.shape[0] != j.type.dof:
+                    raise ValueError(f"joint {j.name!r}: MEAN needs {j.type.dof} numbers, got {mv.shape[0]}")
+                jp.append(("MEAN", " ".join(format_number(float(x)) for x in mv)))
             if j.covariance:
                 jp.append(("COVARIANCE", _nums(j.covariance, full)))
             if j.has_t:

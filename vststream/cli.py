@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from types import ModuleType
 
 from vststream import __version__
-from vststream.errors import VstStreamError
+from vststream.errors import ConfigError, VstStreamError
 
 
 def _command_modules() -> list[ModuleType]:
@@ -53,6 +53,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return int(run(args))
+    except ConfigError as exc:
+        # every problem on its own line, each with its key path
+        print(f"vststream {args.command}: {len(exc.problems)} configuration error(s):", file=sys.stderr)
+        for problem in exc.problems:
+            print(f"  {problem}", file=sys.stderr)
+        return 2
     except VstStreamError as exc:
         print(f"vststream {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -80,6 +80,9 @@ class LabelerConfig:
     reacq_cap_mm: float = 30.0
     #: a marker unseen this many frames is re-acquired only unambiguously and rigidly consistent.
     reacq_after_frames: int = 3
+    #: a group unseen for more than long_lost_frames is searched every long_lost_every frames only.
+    long_lost_frames: int = 24
+    long_lost_every: int = 3
     #: partly labeled rigid groups are re-searched every this many frames (staggered per group).
     audit_frames: int = 12
     #: a one-marker segment is re-acquired by the search only this close to its prediction (mm).
@@ -540,6 +543,10 @@ class Labeler:
         n_lab = (t.group_mask & (lab >= 0)[None, :]).sum(axis=1)
         size = t.group_mask.sum(axis=1)
         lost = gmin >= cfg.reacq_after_frames
+        # a group hidden for long is searched every ``long_lost_every`` frames (staggered): its return
+        # is found a few ms later, at a fraction of the cost of a search every frame
+        stagger = (self._frame_index + np.arange(len(t.groups))) % max(cfg.long_lost_every, 1) == 0
+        lost &= (gmin < cfg.long_lost_frames) | stagger
         audit = (
             (n_lab > 0) & (n_lab < size) & (size >= 2)
             & ((self._frame_index + np.arange(len(t.groups))) % max(cfg.audit_frames, 1) == 0)
@@ -622,8 +629,7 @@ class Labeler:
         x = np.asarray(fit.model_markers, dtype=np.float64)
         if np.isfinite(q).all() and np.isfinite(x).all():
             # segments with no labeled marker of their own: no measured velocity (held, not extrapolated)
-            seg_seen = np.bincount(t.skel.marker_segment[lm], minlength=t.skel.n_segments) > 0
-            frozen_seg = t.has_markers & ~seg_seen
+            frozen_seg = t.has_markers & ~seen
             t.predictor.update(q, x, gap=gap, frozen_dofs=frozen_seg[t.dof_segment],
                                frozen_markers=frozen_seg[t.skel.marker_segment])
             t.fit = fit

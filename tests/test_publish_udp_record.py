@@ -94,6 +94,10 @@ async def test_recorder_writes_replayable_files_and_rotates(tmp_path: Path) -> N
     for p in jsonl:
         lines = [orjson.loads(x) for x in p.read_bytes().splitlines()]
         assert lines[0]["type"] == "hello"
+        placed = lines[0]["subjects"][0]["marker_positions"]
+        i = SKEL.marker_index("LASI")
+        assert placed["LASI"]["segment"] == SKEL.segment_names[int(SKEL.marker_segment[i])]
+        assert placed["LASI"]["position"] == SKEL.marker_local[i].tolist()
         frames += [m["frame"] for m in lines[1:] if m["type"] == "frame"]
     assert frames == list(range(40))
     msgs = [m for p in raw for m in recording.iter_recording(p)]

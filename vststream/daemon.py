@@ -81,6 +81,7 @@ def topology_of(skel: Skeleton) -> SubjectTopology:
         segments=tuple(zip(skel.segment_names, parents)),
         markers=tuple(skel.marker_names),
         sticks=tuple((skel.marker_names[int(a)], skel.marker_names[int(b)]) for a, b in skel.sticks),
+        marker_positions=marker_positions_of(skel),
     )
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vststream.daemon import topology_of
 from vststream.frames import MarkerFrame, PoseFrame, SubjectPose, now_us
 from vststream.kinematics import Skeleton, compile, forward
 from vststream.publishers.base import SubjectTopology
@@ -52,11 +53,7 @@ def pose_frame(skel: Skeleton, frame: int, *, t_receive_us: int | None = None, o
 
 
 def topology(skel: Skeleton) -> SubjectTopology:
-    parents = tuple(None if p < 0 else skel.segment_names[int(p)] for p in skel.parent)
-    return SubjectTopology(
-        name=skel.name, segments=tuple(zip(skel.segment_names, parents)), markers=skel.marker_names,
-        sticks=tuple((skel.marker_names[int(a)], skel.marker_names[int(b)]) for a, b in skel.sticks),
-    )
+    return topology_of(skel)
 
 
 class EchoProcessor:

@@ -9,12 +9,13 @@ the model changes (calibration).
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Self
 
 from vststream.frames import PoseFrame
+from vststream.wire.pose_json import MarkerPlacement
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -25,6 +26,10 @@ class SubjectTopology:
     segments: tuple[tuple[str, str | None], ...]  # (name, parent or None), topological order
     markers: tuple[str, ...]
     sticks: tuple[tuple[str, str], ...]
+    #: marker -> (segment, local position mm): where the model puts each marker, so a viewer can
+    #: draw predicted markers; None when unknown. Travels with the topology, so a model swapped
+    #: by calibration updates it too.
+    marker_positions: Mapping[str, MarkerPlacement] | None = None
 
 
 class Publisher(ABC):

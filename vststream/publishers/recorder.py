@@ -165,7 +165,12 @@ class RecordPublisher(Publisher):
 
     def set_topology(self, subjects: Sequence[SubjectTopology]) -> None:
         super().set_topology(subjects)
-        objs = [topology_object(name=t.name, segments=t.segments, markers=t.markers, sticks=t.sticks) for t in self.topology]
+        objs = [
+            topology_object(
+                name=t.name, segments=t.segments, markers=t.markers, sticks=t.sticks, marker_positions=t.marker_positions
+            )
+            for t in self.topology
+        ]
         self._hello = encode_hello(server="vststream", subjects=objs) + b"\n"
         if self._solved is not None and self._solved.fd >= 0:
             self._solved.add(self._hello)

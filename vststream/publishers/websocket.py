@@ -275,7 +275,9 @@ class WebSocketPublisher(Publisher):
         objs = [
             topology_object(
                 name=t.name, segments=t.segments, markers=t.markers, sticks=t.sticks,
-                marker_positions=self.marker_positions.get(t.name),
+                marker_positions=(
+                    t.marker_positions if t.marker_positions is not None else self.marker_positions.get(t.name)
+                ),
             )
             for t in self.topology
         ]

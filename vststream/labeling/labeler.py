@@ -44,7 +44,7 @@ from vststream.kinematics.tree import Skeleton
 from vststream.labeling.assign import CHI2_3_999, assign
 from vststream.labeling.boot import BootConfig, SolverLike, boot, free_root
 from vststream.labeling.predict import Predictor, prediction_sigma
-from vststream.labeling.reacquire import rigid_groups, search_segment
+from vststream.labeling.reacquire import cluster_match, rigid_groups, search_segment
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -85,6 +85,9 @@ class LabelerConfig:
     long_lost_every: int = 3
     #: partly labeled rigid groups are re-searched every this many frames (staggered per group).
     audit_frames: int = 12
+    #: lost Free-jointed children: rigid-cluster tolerance (mm) and how far from the prediction (mean, mm).
+    free_cluster_tol_mm: float = 30.0
+    free_cluster_reach_mm: float = 250.0
     #: a one-marker segment is re-acquired by the search only this close to its prediction (mm).
     single_search_mm: float = 60.0
     #: rigidity tolerance (mm) for a re-acquired marker against labeled markers of its segment.
@@ -152,6 +155,7 @@ class _Track:
     dof_segment: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (D,) owning segment
     group_mask: BoolArray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))  # (G, M)
     rms_ema: float = 0.0  # running fit RMS of the subject (mm)
+    free_children: list[tuple[int, IntArray]] = field(default_factory=list)  # Free non-root segments, >= 3 markers
     pair_a: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # marker pairs on one rigid body
     pair_b: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     pair_d: FloatArray = field(default_factory=lambda: np.zeros(0))  # their model distance (mm)
@@ -214,11 +218,17 @@ class Labeler:
         from vststream.kinematics.forward import forward
 
         ref = forward(skel, skel.zero_state()).markers[0]
+        free_children = [
+            (s, np.flatnonzero(skel.marker_segment == s).astype(np.int64))
+            for s in range(skel.n_segments)
+            if int(skel.parent[s]) >= 0 and int(skel.joint_type[s]) == 6 and int((skel.marker_segment == s).sum()) >= 3
+        ]
         pair_a = np.asarray(pa, dtype=np.int64)
         pair_b = np.asarray(pb, dtype=np.int64)
         pair_d = np.linalg.norm(ref[pair_a] - ref[pair_b], axis=1) if pa else np.zeros(0)
         return _Track(
             name=name,
+            free_children=free_children,
             pair_a=pair_a,
             pair_b=pair_b,
             pair_d=pair_d,
@@ -405,6 +415,8 @@ class Labeler:
                 lab = labels[i]
                 taken[lab[lab >= 0]] = True
             for i in tracked:
+                if self.tracks[i].free_children:
+                    self._search_free_children(self.tracks[i], labels[i], fits1[i], points, taken)
                 self._search_lost_segments(self.tracks[i], labels[i], fits1[i], points, taken)
         # ---- rigidity: labels on one rigid body must keep their model distances (catches swaps)
         for i in tracked:
@@ -530,6 +542,37 @@ class Labeler:
             ]
             if float(np.median(errs)) > cfg.rigid_tol_mm:
                 lab[mk] = -1
+
+    def _search_free_children(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray, taken: BoolArray) -> None:
+        """A lost Free-jointed child (pyCGM's Thorax, Head: no fixed joint centre) is found by a
+        rigid-cluster match of its markers near where the chain predicts it."""
+        cfg = self.config
+        model = np.asarray(fit.model_markers, dtype=np.float64)
+        for g, (_, sm) in enumerate(t.free_children):
+            had = lab[sm].copy()
+            n_had = int((had >= 0).sum())
+            lost = n_had == 0 and int(t.miss[sm].min()) >= cfg.reacq_after_frames
+            audit = 0 < n_had < sm.size and (self._frame_index + g) % max(cfg.audit_frames, 1) == 0
+            if not (lost and (self._frame_index + g) % max(cfg.long_lost_every, 1) == 0) and not audit:
+                continue
+            avail = ~taken
+            avail[had[had >= 0]] = True
+            cands = cluster_match(model[sm], points, avail, tol_mm=cfg.free_cluster_tol_mm, max_results=4)
+            best = None
+            for n_m, _, cl in cands:
+                ok = cl >= 0
+                if audit and (n_m <= n_had or not np.array_equal(cl[had >= 0], had[had >= 0])):
+                    continue  # an audit only adds markers to the labels it has
+                d = float(np.mean(np.linalg.norm(points[cl[ok]] - model[sm][ok], axis=1)))
+                if d <= cfg.free_cluster_reach_mm and (best is None or (n_m, -d) > (best[0], -best[1])):
+                    best = (n_m, d, cl)
+            if best is None:
+                continue
+            cl = best[2]
+            taken[had[had >= 0]] = False
+            lab[sm] = cl
+            taken[cl[cl >= 0]] = True
+            self.stats["segment_searches_found"] += 1
 
     def _search_lost_segments(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray, taken: BoolArray) -> None:
         """Search lost groups (every frame) and audit partly labeled ones (every ``audit_frames``,

@@ -230,7 +230,10 @@ async def test_serial_device_vanishes_and_comes_back_behind_a_symlink(
             assert isinstance(src, SerialSource)
             for _ in range(5):
                 await _next(src)
-            stop(a)  # the emulator closes its pty: the device is gone
+            # the device goes away: drop the link first, so a reopen can never land on another
+            # process's terminal that is handed the same /dev/pts number, then the emulator closes its pty
+            link.unlink()
+            stop(a)
             for _ in range(200):
                 if not src.connected and src.reopen_attempts >= 4:
                     break
@@ -239,7 +242,6 @@ async def test_serial_device_vanishes_and_comes_back_behind_a_symlink(
             assert 0 < src.backoff_s <= 0.2  # capped
             assert src.counters.reconnects == 0
             b = emitter(2)
-            link.unlink()
             link.symlink_to(first_line(b, "serial device:"))
             # frames resume through the same source object, no restart
             got = None

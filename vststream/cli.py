@@ -54,10 +54,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(run(args))
     except ConfigError as exc:
-        # every problem on its own line, each with its key path
-        print(f"vststream {args.command}: {len(exc.problems)} configuration error(s):", file=sys.stderr)
-        for problem in exc.problems:
-            print(f"  {problem}", file=sys.stderr)
+        if len(exc.problems) > 1:
+            # every problem on its own line, each with its key path
+            print(f"vststream {args.command}: {len(exc.problems)} configuration errors:", file=sys.stderr)
+            for problem in exc.problems:
+                print(f"  {problem}", file=sys.stderr)
+        else:
+            print(f"vststream {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except VstStreamError as exc:
         print(f"vststream {args.command}: error: {exc}", file=sys.stderr)

@@ -17,10 +17,17 @@ trials, see docs/conventions.md and tests/test_realdata_model.py)::
 - Markers: POSITION is in the segment frame (after Post).
 
 A joint T entry that is a number locks that DOF at that value (``Skeleton.dof_locked``).
+``compile(..., lock_prior_sd_rad=SD)`` (additive option, default off) reads the locked rotation
+entries as a strong prior instead: the DOF is free, its MEAN is the lock value and its COVARIANCE
+row and column become ``SD²`` on the diagonal (zero elsewhere), so the solver keeps it near the
+lock unless the markers insist (``lock_prior_sd_mm`` does the same for locked translations of Free
+joints; left locked when None). Measured on RoboSM / ANTO_M walking (docs/calibration.md): the
+arms cannot follow a walking trial with the clavicle locks held hard, whatever the geometry.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
@@ -49,10 +56,57 @@ def post_transform(
     return r, t
 
 
+def soften_locks(skel: Skeleton, sd_rad: float | None, sd_mm: float | None = None) -> Skeleton:
+    """``skel`` with its locked DOFs turned into a prior on the lock value (see the module doc).
+
+    sd_rad: prior SD of locked rotation entries (None: they stay locked); sd_mm: the same for
+    locked translation entries (Free joints' last three). Returns ``skel`` itself when nothing
+    changes."""
+    for what, v in (("lock_prior_sd_rad", sd_rad), ("lock_prior_sd_mm", sd_mm)):
+        if v is not None and not (np.isfinite(v) and v > 0.0):
+            raise ValueError(f"{what} must be a finite number > 0 or None, got {v}")
+    locked = skel.dof_locked.astype(bool)
+    is_trans = np.zeros(skel.n_dof, dtype=bool)
+    for s in range(skel.n_segments):
+        if int(skel.joint_type[s]) == JointType.FREE:
+            d0 = int(skel.dof_start[s])
+            is_trans[d0 + 3 : d0 + 6] = True
+    sd = np.full(skel.n_dof, np.nan)
+    if sd_rad is not None:
+        sd[~is_trans] = sd_rad
+    if sd_mm is not None:
+        sd[is_trans] = sd_mm
+    soften = locked & np.isfinite(sd)
+    if not soften.any():
+        return skel
+    cov = skel.covariance.copy()
+    mean = skel.mean.copy()
+    idx = np.flatnonzero(soften)
+    cov[idx, :] = 0.0
+    cov[:, idx] = 0.0
+    cov[idx, idx] = sd[idx] ** 2
+    mean[idx] = skel.dof_lock_value[idx]
+    dof_locked = skel.dof_locked.copy()
+    dof_locked[idx] = False
+    lock_value = skel.dof_lock_value.copy()
+    lock_value[idx] = 0.0  # the tree.Skeleton convention: 0 where free
+    return dataclasses.replace(skel, covariance=cov, mean=mean, dof_locked=dof_locked, dof_lock_value=lock_value)
+
+
 def compile(
-    model: TemplateModel, overrides: Mapping[str, float] | None = None, *, name: str | None = None
+    model: TemplateModel,
+    overrides: Mapping[str, float] | None = None,
+    *,
+    name: str | None = None,
+    lock_prior_sd_rad: float | None = None,
+    lock_prior_sd_mm: float | None = None,
 ) -> Skeleton:
-    """Resolve ``model`` with ``overrides`` (parameter name -> value) and build its Skeleton."""
+    """Resolve ``model`` with ``overrides`` (parameter name -> value) and build its Skeleton.
+
+    lock_prior_sd_rad / lock_prior_sd_mm (default None: T numbers are hard locks): read the T
+    locks as a prior of that SD on the lock value instead (``soften_locks``)."""
+    if lock_prior_sd_rad is not None or lock_prior_sd_mm is not None:
+        return soften_locks(compile(model, overrides, name=name), lock_prior_sd_rad, lock_prior_sd_mm)
     if not model.segments:
         raise TemplateError("the model has no segments: nothing to compile", path=model.path)
     values = model.parameter_values(overrides)

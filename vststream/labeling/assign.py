@@ -171,19 +171,66 @@ def assign(
         np.ascontiguousarray(pred, dtype=np.float64), np.ascontiguousarray(sigma, dtype=np.float64),
         np.ascontiguousarray(points, dtype=np.float64), cand, float(gate),
     )
+    if rows.size == 0:
+        return _empty(r)
+    ri, ci = linear_sum_assignment(cost)
+    if backend == "numba":
+        out_col, out_d2, amb = _finish_numba(cost, ri, ci, rows, cols, cand, r, float(gate), float(ratio), float(floor))
+    else:
+        out_col, out_d2, amb = _finish_numpy(cost, ri, ci, rows, cols, cand, r, float(gate), float(ratio), float(floor))
+    return Assignment(col=out_col, d2=out_d2, ambiguous=amb)
+
+
+@njit(cache=True)
+def _finish_numba(
+    cost: FloatArray, ri: IntArray, ci: IntArray, rows: IntArray, cols: IntArray, cand: IntArray, r: int,
+    gate: float, ratio: float, floor: float,
+) -> tuple[IntArray, FloatArray, BoolArray]:  # pragma: no cover - compiled
+    """The assignment's pairs inside the gate and their ambiguity, in one pass (``_finish_numpy``)."""
+    out_col = np.full(r, -1, dtype=np.int64)
+    out_d2 = np.full(r, np.inf)
+    amb = np.zeros(r, dtype=np.bool_)
+    nr = rows.shape[0]
+    nc = cols.shape[0]
+    # the accepted pairs (a real column, inside the gate): their row -> column in the block
+    pick = np.full(nr, -1, dtype=np.int64)
+    for k in range(ri.shape[0]):
+        a = ri[k]
+        b = ci[k]
+        if b < nc and cost[a, b] < gate:
+            pick[a] = b
+            out_col[rows[a]] = cand[cols[b]]
+            out_d2[rows[a]] = cost[a, b]
+    if ratio > 0.0:
+        for a in range(nr):
+            b = pick[a]
+            if b < 0:
+                continue
+            second = _BIG
+            for c in range(nc):
+                if c != b and cost[a, c] < second:
+                    second = cost[a, c]
+            for e in range(nr):
+                if e != a and cost[e, b] < second:
+                    second = cost[e, b]
+            amb[rows[a]] = second < ratio * max(cost[a, b], floor)
+    return out_col, out_d2, amb
+
+
+def _finish_numpy(
+    cost: FloatArray, ri: IntArray, ci: IntArray, rows: IntArray, cols: IntArray, cand: IntArray, r: int,
+    gate: float, ratio: float, floor: float,
+) -> tuple[IntArray, FloatArray, BoolArray]:
+    """Reference path of ``_finish_numba`` (same results)."""
     out_col = np.full(r, -1, dtype=np.int64)
     out_d2 = np.full(r, np.inf)
     amb = np.zeros(r, dtype=bool)
-    nr = rows.size
     nc = cols.size
-    if nr == 0:
-        return Assignment(col=out_col, d2=out_d2, ambiguous=amb)
-    ri, ci = linear_sum_assignment(cost)
     take = ci < nc
     ri = ri[take]
     ci = ci[take]
     if ri.size == 0:
-        return Assignment(col=out_col, d2=out_d2, ambiguous=amb)
+        return out_col, out_d2, amb
     block = cost[:, :nc]
     chosen = block[ri, ci]
     ok = chosen < gate
@@ -201,7 +248,7 @@ def assign(
         col_vals[ri, np.arange(ri.size)] = _BIG
         second = np.minimum(row_vals.min(axis=1), col_vals.min(axis=0))
         amb[g_rows] = second < ratio * np.maximum(chosen, floor)
-    return Assignment(col=out_col, d2=out_d2, ambiguous=amb)
+    return out_col, out_d2, amb
 
 
 def kabsch(src: FloatArray, dst: FloatArray, *, yaw_only: bool = False, up_axis: int = 2) -> tuple[FloatArray, FloatArray]:

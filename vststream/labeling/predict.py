@@ -19,6 +19,7 @@ import numpy as np
 import numpy.typing as npt
 
 from vststream.kinematics.tree import JointType, Skeleton
+from vststream.labeling.kernels import nb_predict, nb_prediction_sigma, nb_update
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -39,9 +40,16 @@ class Prediction:
 class Predictor:
     """Damped constant-velocity prediction for one subject (see the module docstring)."""
 
-    def __init__(self, skel: Skeleton, *, alpha: float = 0.7) -> None:
+    def __init__(self, skel: Skeleton, *, alpha: float = 0.7, backend: str = "numba") -> None:
+        if backend not in ("numba", "numpy"):
+            raise ValueError(f"Predictor backend must be 'numba' or 'numpy', not {backend!r}")
         self.skel = skel
         self.alpha = float(alpha)
+        self.backend = backend
+        self._locked = np.ascontiguousarray(skel.dof_locked, dtype=np.bool_)
+        self._lock_value = np.ascontiguousarray(skel.dof_lock_value, dtype=np.float64)
+        self._no_dofs = np.zeros(skel.n_dof, dtype=np.bool_)
+        self._no_markers = np.zeros(skel.n_markers, dtype=np.bool_)
         rot_idx: list[int] = []
         for s in range(skel.n_segments):
             if int(skel.joint_type[s]) in (JointType.BALL, JointType.FREE):
@@ -71,6 +79,19 @@ class Predictor:
         if self.q is None or self.markers is None or gap > MAX_GAP_FRAMES:
             self.reset(q, markers)
             return
+        if self.backend == "numba":
+            qc = np.array(q, dtype=np.float64)  # copies: the state owns its arrays
+            xc = np.array(markers, dtype=np.float64)
+            q_prev = np.empty_like(qc)
+            x_prev = np.empty_like(xc)
+            nb_update(
+                qc, xc, self.q, self.markers, int(gap),
+                self._no_dofs if frozen_dofs is None else np.ascontiguousarray(frozen_dofs, dtype=np.bool_),
+                self._no_markers if frozen_markers is None else np.ascontiguousarray(frozen_markers, dtype=np.bool_),
+                q_prev, x_prev,
+            )
+            self.q, self.markers, self.q_prev, self.markers_prev = qc, xc, q_prev, x_prev
+            return
         if gap <= 1:
             self.q_prev = self.q
             self.markers_prev = self.markers
@@ -91,6 +112,12 @@ class Predictor:
         if self.q is None or self.q_prev is None or self.markers is None or self.markers_prev is None:
             raise RuntimeError("predict() before the first update")
         g = float(min(max(gap, 0), MAX_GAP_FRAMES)) * self.alpha
+        if self.backend == "numba":
+            q_out = np.empty_like(self.q)
+            x_out = np.empty_like(self.markers)
+            nb_predict(self.q, self.q_prev, self.markers, self.markers_prev, self._rot_start, self._locked,
+                       self._lock_value, g, MAX_ROT_STEP_RAD, q_out, x_out)
+            return Prediction(q=q_out, markers=x_out)
         dq = self.q - self.q_prev
         if self._rot_idx.size:
             trip = np.abs(dq[self._rot_idx]).max(axis=1) > MAX_ROT_STEP_RAD
@@ -103,9 +130,16 @@ class Predictor:
 
 
 def prediction_sigma(
-    base_sigma: FloatArray, miss: IntArray, *, sigma_pred_mm: float, growth_mm: float, cap_mm: float
+    base_sigma: FloatArray, miss: IntArray, *, sigma_pred_mm: float, growth_mm: float, cap_mm: float,
+    backend: str = "numba",
 ) -> FloatArray:
     """(M,) gate sigma: marker noise (base) ⊕ prediction uncertainty growing while unseen."""
+    if backend == "numba" and base_sigma.ndim == 1 and base_sigma.shape == miss.shape:
+        res: FloatArray = nb_prediction_sigma(
+            np.ascontiguousarray(base_sigma, dtype=np.float64), np.ascontiguousarray(miss, dtype=np.int64),
+            float(sigma_pred_mm), float(growth_mm), float(cap_mm),
+        )
+        return res
     pred = np.minimum(sigma_pred_mm + growth_mm * miss.astype(np.float64), cap_mm)
     out: FloatArray = np.sqrt(base_sigma * base_sigma + pred * pred)
     return out

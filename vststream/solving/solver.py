@@ -35,6 +35,7 @@ reference path the tests compare against.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from typing import Any, Literal
@@ -143,6 +144,11 @@ class Solver:
             np.ascontiguousarray(lay.chain_len), k.w_local, k.free, k.lock_value, k.q_default, k.prior_info,
             k.prior_mean, k.hold_info, k.damp_floor, k.step_scale, k.step_limit, k.ridge, k.det_var_max, k.own_needed,
         )
+        self._mdn = (skel.n_markers, skel.n_dof, skel.n_segments)
+        self._ones = np.ones(skel.n_markers)
+        self._quality_div = max(self.quality_scale_mm, 1e-12)
+        self._args: tuple[Any, ...] = self._sk + self._const
+        self._kernel: Callable[..., None] = nb_fit
         self.warmup_s = 0.0
         if backend == "numba":
             t0 = time.perf_counter()
@@ -214,7 +220,7 @@ class Solver:
         (None: the prior mean, locked entries at their values); weights: (M,) multipliers of the
         model's marker weights (0 = ignore); iterations: overrides ``max_iterations``."""
         skel = self.skel
-        m, d, n = skel.n_markers, skel.n_dof, skel.n_segments
+        m, d, n = self._mdn
         obs = np.ascontiguousarray(observed, dtype=np.float64)
         if obs.shape != (m, 3):
             raise ValueError(f"subject {skel.name!r}: observed markers must have shape ({m}, 3), got {obs.shape}")
@@ -225,7 +231,7 @@ class Solver:
             if qs.shape != (d,):
                 raise ValueError(f"subject {skel.name!r}: q0 must have shape ({d},), got {qs.shape}")
         if weights is None:
-            uw = np.ones(m)
+            uw = self._ones  # read only in the kernels
         else:
             uw = np.ascontiguousarray(weights, dtype=np.float64)
             if uw.shape != (m,):
@@ -236,7 +242,6 @@ class Solver:
         determined: npt.NDArray[Any]
         occluded: npt.NDArray[Any]
         if self.backend == "numba":
-            kernel: Callable[..., None] = nb_fit
             q = np.empty(d)
             seg_r = np.empty((n, 3, 3))
             seg_t = np.empty((n, 3))
@@ -248,25 +253,26 @@ class Solver:
             determined = np.empty(d, dtype=np.bool_)
             occluded = np.empty(n, dtype=np.bool_)
             stats = np.empty(N_STATS)
-            kernel(*self._sk, *self._const, obs, uw, qs, n_it, self.tolerance, MAX_ABS_COORD_MM, self.robust_mm,
-                   q, seg_r, seg_t, loc_r, loc_t, markers, resid, used, determined, occluded, stats)
+            self._kernel(*self._args, obs, uw, qs, n_it, self.tolerance, MAX_ABS_COORD_MM, self.robust_mm,
+                         q, seg_r, seg_t, loc_r, loc_t, markers, resid, used, determined, occluded, stats)
         else:
             out = fit_reference(skel, self.layout, self.constants, obs, uw, qs, n_it, self.tolerance, MAX_ABS_COORD_MM,
                                 self.robust_mm)
             q, seg_r, seg_t, loc_r, loc_t = out["q"], out["seg_R"], out["seg_t"], out["loc_R"], out["loc_t"]
             markers, resid, used = out["markers"], out["resid"], out["used"]
             determined, occluded, stats = out["determined"], out["occluded"], out["stats"]
-        n_used = int(stats[STAT_N_USED])
-        rms = float(stats[STAT_RMS])
-        if n_used == 0 or not np.isfinite(rms):
+        st = stats.tolist()
+        n_used = int(st[STAT_N_USED])
+        rms = float(st[STAT_RMS])
+        if n_used == 0 or not math.isfinite(rms):
             quality = 0.0
         else:
-            quality = float(stats[STAT_FRAC_DETERMINED]) / (1.0 + (rms / max(self.quality_scale_mm, 1e-12)) ** 2)
+            quality = float(st[STAT_FRAC_DETERMINED]) / (1.0 + (rms / self._quality_div) ** 2)
         return FitResult(
             q=q, seg2world_R=seg_r, seg2world_t=seg_t, seg2parent_R=loc_r, seg2parent_t=loc_t, model_markers=markers,
-            residuals=resid, occluded=occluded, quality=quality, rms_mm=rms, iterations=int(stats[STAT_ITERATIONS]),
-            converged=bool(stats[STAT_CONVERGED]), used=used, dof_determined=determined, n_used=n_used,
-            cost=float(stats[STAT_COST]),
+            residuals=resid, occluded=occluded, quality=quality, rms_mm=rms, iterations=int(st[STAT_ITERATIONS]),
+            converged=bool(st[STAT_CONVERGED]), used=used, dof_determined=determined, n_used=n_used,
+            cost=float(st[STAT_COST]),
         )
 
     # ------------------------------------------------------------------------------------------

@@ -54,6 +54,8 @@ FD_STEP_LENGTH = 1e-4
 FD_STEP_ANGLE = 1e-6
 #: Iterations of the pose-only fit at the template geometry (a start and the "before" figure).
 POSE_ONLY_ITERATIONS = 20
+#: A marker this close (mm, template geometry) to a child joint's centre marks that joint (``joint_markers_last``).
+JOINT_MARKER_MM = 1.0
 
 Compile = Callable[[TemplateModel, Mapping[str, float] | None], Skeleton]
 
@@ -75,6 +77,7 @@ class CalibrationOptions:
     update_mean: bool = True  # non-root joint MEAN := the fitted static pose (the subject's neutral)
     pose_prior_weight: float = 1.0  # scales the pose prior rows (q - MEAN) / SD
     static_pose_sd_rad: float | None = None  # prior SD of non-root joint rotations around MEAN (the neutral pose)
+    joint_markers_last: bool = True  # coordinates of a marker on a child joint's centre are held first
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -289,6 +292,7 @@ class _Problem:
             if options.fit_static_parameters or not p.static
         ]
         if options.fit_marker_coordinates:
+            coords: list[tuple[str, int, int]] = []
             for m, mk in enumerate(model.markers):
                 for a in range(3):
                     e = mk.position[a]
@@ -296,7 +300,24 @@ class _Problem:
                         continue
                     if options.hold_zero_coordinates and evaluate(e, {}) == 0.0:
                         continue  # a definition (the marker lies on a segment axis or plane)
-                    self.candidates.append(("coord", m, a))
+                    coords.append(("coord", m, a))
+            if options.joint_markers_last:
+                # a marker the template puts on a child joint's centre (RoboSM: CLAV at the pivot
+                # of both clavicles) says where that joint is; where the static trial cannot tell
+                # its coordinates from the other markers' (the segment frame and the joint centre
+                # trade against the markers), its coordinates are the ones held, so the joint
+                # stays where the template puts it relative to that marker
+                on_joint = [
+                    any(
+                        float(np.linalg.norm(sk.marker_local[m] - sk.pre_t[c])) <= JOINT_MARKER_MM
+                        for c in np.flatnonzero(sk.parent == sk.marker_segment[m])
+                    )
+                    for _, m, _ in coords
+                ]
+                coords = [c for c, j in zip(coords, on_joint, strict=True) if not j] + [
+                    c for c, j in zip(coords, on_joint, strict=True) if j
+                ]
+            self.candidates.extend(coords)
         self.active: list[int] = []  # indices into candidates
 
     # -- geometry

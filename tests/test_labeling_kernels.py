@@ -15,6 +15,16 @@ from scipy.optimize import linear_sum_assignment
 from tests.skeletons import full_body
 from vststream.kinematics import Skeleton, forward
 from vststream.labeling.assign import CHI2_3_999, _build_numba, _finish_numba, _finish_numpy, assign
+from vststream.labeling.kernels import (
+    nb_group_selection,
+    nb_pairwise_sum,
+    nb_rigid_consistency,
+    nb_round2_sigma,
+    nb_tight_sigma,
+    nb_update_state,
+    rigid_consistency_numpy,
+    update_state_numpy,
+)
 from vststream.labeling.predict import MAX_GAP_FRAMES, Predictor, prediction_sigma
 
 
@@ -120,3 +130,144 @@ def test_predictor_numba_equals_numpy(skel: Skeleton) -> None:
     assert trips > 0
     with pytest.raises(ValueError):
         Predictor(skel, backend="fortran")
+
+
+# -- labeler bookkeeping kernels against their numpy references ------------------------------------
+
+
+def test_pairwise_sum_matches_numpy_mean() -> None:
+    rng = np.random.default_rng(11)
+    for n in [*range(1, 140), 257, 1000]:
+        a = rng.random(n) * rng.uniform(1.0, 1000.0)
+        assert nb_pairwise_sum(a, 0, n) / n == np.mean(a)
+
+
+def _state(skel: Skeleton, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    m = skel.n_markers
+    lab = np.where(rng.random(m) < 0.7, rng.permutation(m + 5)[:m], -1).astype(np.int64)
+    seg_of = skel.marker_segment[(lab >= 0)] if m else np.zeros(0, dtype=np.int64)
+    resid = rng.gamma(2.0, 3.0, m)
+    resid[rng.random(m) < 0.1] = np.nan
+    resid[rng.random(m) < 0.05] = 50.0  # beyond the clamps (400, 900 mm²)
+    assert seg_of.dtype == np.int64
+    return {
+        "lab": lab,
+        "resid": resid,
+        "seg_lost": rng.random(skel.n_segments) < 0.3,
+        "miss": rng.choice(np.array([0, 0, 0, 1, 2, 3, 5, 30, 10**6], dtype=np.int64), m),
+        "resid_ms": rng.uniform(0.5, 30.0, m),
+    }
+
+
+def test_update_state_numba_equals_numpy(skel: Skeleton) -> None:
+    rng = np.random.default_rng(5)
+    has = np.bincount(skel.marker_segment, minlength=skel.n_segments) > 0
+    dof_segment = np.repeat(np.arange(skel.n_segments), skel.dof_count).astype(np.int64)
+    backs = 0
+    for k in range(60):
+        st = _state(skel, rng)
+        if k % 10 == 0:
+            st["lab"][:] = -1  # nothing labeled: NaN RMS
+        gap = int(rng.integers(1, 4))
+        outs = []
+        for fn in (nb_update_state, update_state_numpy):
+            sl, mi, rm = st["seg_lost"].copy(), st["miss"].copy(), st["resid_ms"].copy()
+            fd = np.zeros(skel.n_dof, dtype=np.bool_)
+            fm = np.zeros(skel.n_markers, dtype=np.bool_)
+            n_back, rms = fn(st["lab"], skel.marker_segment, dof_segment, has, st["resid"], gap, 3, sl, mi, rm, fd, fm)
+            outs.append((n_back, rms, sl, mi, rm, fd, fm))
+        a, b = outs
+        assert a[0] == b[0]
+        assert (np.isnan(a[1]) and np.isnan(b[1])) or a[1] == b[1]
+        for u, v in zip(a[2:], b[2:], strict=True):
+            np.testing.assert_array_equal(u, v)
+        backs += a[0]
+    assert backs > 0
+
+
+def test_rigid_consistency_numba_equals_numpy(skel: Skeleton) -> None:
+    from vststream.labeling.reacquire import rigid_groups
+
+    groups = rigid_groups(skel)
+    pa = [int(gm[x]) for _, gm in groups for x in range(gm.size) for _y in range(x + 1, gm.size)]
+    pb = [int(gm[y]) for _, gm in groups for x in range(gm.size) for y in range(x + 1, gm.size)]
+    pair_a = np.asarray(pa, dtype=np.int64)
+    pair_b = np.asarray(pb, dtype=np.int64)
+    q = skel.zero_state()
+    ref = forward(skel, np.where(np.isfinite(q), q, 0.0)).markers[0]
+    pair_d = np.linalg.norm(ref[pair_a] - ref[pair_b], axis=1)
+    rng = np.random.default_rng(9)
+    drops = 0
+    for k in range(60):
+        pts = ref + rng.normal(0.0, 1.0, ref.shape)
+        lab = np.arange(skel.n_markers, dtype=np.int64)
+        lab[rng.random(skel.n_markers) < 0.15] = -1
+        for _ in range(int(rng.integers(0, 4))):  # swaps and ghosts: broken distances
+            i, j = rng.integers(0, skel.n_markers, 2)
+            lab[i], lab[j] = lab[j], lab[i]
+        if k % 7 == 0:
+            pts[rng.integers(0, skel.n_markers)] += 40.0
+        resid_ms = rng.uniform(0.5, 20.0, skel.n_markers)
+        la, lb = lab.copy(), lab.copy()
+        da = nb_rigid_consistency(la, pts, pair_a, pair_b, pair_d, resid_ms, 12.0)
+        db = rigid_consistency_numpy(lb, pts, pair_a, pair_b, pair_d, resid_ms, 12.0)
+        assert da == db
+        np.testing.assert_array_equal(la, lb)
+        drops += da
+    assert drops > 0
+
+
+def _tight_numpy(m: np.ndarray, base: np.ndarray, resid_ms: np.ndarray, rms_ema: float) -> np.ndarray:
+    floor = np.maximum(np.maximum(3.0, base[m]), 1.5 * rms_ema)
+    s = np.maximum(floor, 2.5 * np.sqrt(resid_ms[m]))
+    out: np.ndarray = np.minimum(s, np.maximum(4.0 * 3.0 + base[m], floor))
+    return out
+
+
+def test_tight_and_round2_sigma_numba_equal_numpy(skel: Skeleton) -> None:
+    rng = np.random.default_rng(13)
+    for _ in range(30):
+        st = _state(skel, rng)
+        base = rng.uniform(1.0, 4.0, skel.n_markers)
+        rms_ema = float(rng.uniform(0.0, 15.0))
+        m = np.flatnonzero(rng.random(skel.n_markers) < 0.6).astype(np.int64)
+        tight = _tight_numpy(m, base, st["resid_ms"], rms_ema)
+        np.testing.assert_array_equal(nb_tight_sigma(m, base, st["resid_ms"], rms_ema, 3.0, 1.5, 2.5), tight)
+        miss = st["miss"]
+        measured = np.bincount(skel.marker_segment[miss == 0], minlength=skel.n_segments) > 0
+        grow = ~measured[skel.marker_segment[m]]
+        extra = np.where(grow, np.minimum(2.0 * np.minimum(miss[m], 10**4).astype(np.float64), 30.0), 0.0)
+        want = np.sqrt(tight * tight + extra * extra)
+        got = nb_round2_sigma(m, skel.marker_segment, skel.n_segments, miss, base, st["resid_ms"], rms_ema,
+                              3.0, 1.5, 2.5, 2.0, 30.0)
+        np.testing.assert_array_equal(got, want)
+
+
+def test_group_selection_numba_equals_numpy(skel: Skeleton) -> None:
+    from vststream.labeling.reacquire import rigid_groups
+
+    groups = rigid_groups(skel)
+    gmask = np.zeros((len(groups), skel.n_markers), dtype=bool)
+    for g, (_, gm) in enumerate(groups):
+        gmask[g, gm] = True
+    starts = np.cumsum([0] + [gm.size for _, gm in groups]).astype(np.int64)
+    members = np.concatenate([gm for _, gm in groups] + [np.zeros(0, dtype=np.int64)]).astype(np.int64)
+    rng = np.random.default_rng(17)
+    picked = 0
+    for fi in range(80):
+        st = _state(skel, rng)
+        miss, lab = st["miss"], st["lab"]
+        gmin = np.where(gmask, miss[None, :], 10**9).min(axis=1)
+        n_lab = (gmask & (lab >= 0)[None, :]).sum(axis=1)
+        size = gmask.sum(axis=1)
+        lost = gmin >= 3
+        ar = fi + np.arange(len(groups))
+        lost &= (gmin < 24) | (ar % 3 == 0)
+        audit = (n_lab > 0) & (n_lab < size) & (size >= 2) & (ar % 12 == 0)
+        sel = np.flatnonzero(lost | audit)
+        s2, l2, n2 = nb_group_selection(starts, members, miss, lab, fi, 3, 24, 3, 12)
+        np.testing.assert_array_equal(s2, sel)
+        np.testing.assert_array_equal(l2, lost)
+        np.testing.assert_array_equal(n2, n_lab)
+        picked += sel.size
+    assert picked > 0

@@ -95,3 +95,286 @@ def nb_prediction_sigma(
         p = min(sigma_pred_mm + growth_mm * float(miss[i]), cap_mm)
         out[i] = np.sqrt(base_sigma[i] * base_sigma[i] + p * p)
     return out
+
+
+# -- labeler bookkeeping (``labeler.py`` helpers: same contracts, one compiled call each) ----------
+
+
+@njit
+def nb_pairwise_sum(a: FloatArray, lo: int, n: int) -> float:  # pragma: no cover - compiled
+    """Sum of a[lo : lo + n] in numpy's pairwise order (``np.add.reduce`` on a contiguous
+    float64 vector), so that means computed here equal numpy's bit for bit."""
+    if n < 8:
+        res = 0.0
+        for i in range(lo, lo + n):
+            res += a[i]
+        return res
+    if n <= 128:
+        r0 = a[lo]
+        r1 = a[lo + 1]
+        r2 = a[lo + 2]
+        r3 = a[lo + 3]
+        r4 = a[lo + 4]
+        r5 = a[lo + 5]
+        r6 = a[lo + 6]
+        r7 = a[lo + 7]
+        i = 8
+        while i < n - (n % 8):
+            r0 += a[lo + i]
+            r1 += a[lo + i + 1]
+            r2 += a[lo + i + 2]
+            r3 += a[lo + i + 3]
+            r4 += a[lo + i + 4]
+            r5 += a[lo + i + 5]
+            r6 += a[lo + i + 6]
+            r7 += a[lo + i + 7]
+            i += 8
+        res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+        while i < n:
+            res += a[lo + i]
+            i += 1
+        return float(res)
+    n2 = n // 2
+    n2 -= n2 % 8
+    total: float = nb_pairwise_sum(a, lo, n2) + nb_pairwise_sum(a, lo + n2, n - n2)
+    return total
+
+
+@njit
+def nb_update_state(
+    lab: IntArray, marker_segment: IntArray, dof_segment: IntArray, has_markers: BoolArray, resid: FloatArray,
+    gap: int, reacq_after_frames: int, seg_lost: BoolArray, miss: IntArray, resid_ms: FloatArray,
+    frozen_dofs: BoolArray, frozen_markers: BoolArray,
+) -> tuple[int, float]:  # pragma: no cover - compiled
+    """The bookkeeping of ``Labeler._update_state`` after a frame's fit, in place.
+
+    seg_lost, miss, resid_ms (M,) are updated; frozen_dofs (D,) / frozen_markers (M,) receive the
+    entries of segments with markers but none labeled. Returns (segments re-acquired, this frame's
+    fit RMS in mm over the labeled markers with a finite residual, NaN if none)."""
+    n_seg = has_markers.shape[0]
+    m = lab.shape[0]
+    seen = np.zeros(n_seg, dtype=np.bool_)
+    min_miss = np.full(n_seg, 10**9, dtype=np.int64)
+    for k in range(m):
+        s = marker_segment[k]
+        if lab[k] >= 0:
+            seen[s] = True
+        if miss[k] < min_miss[s]:
+            min_miss[s] = miss[k]
+    n_back = 0
+    for s in range(n_seg):
+        if seg_lost[s] and seen[s]:
+            n_back += 1
+            seg_lost[s] = False
+        if has_markers[s] and not seen[s] and min_miss[s] + gap >= reacq_after_frames:
+            seg_lost[s] = True
+    sq = np.empty(m)
+    n_upd = 0
+    for k in range(m):
+        if lab[k] >= 0 and np.isfinite(resid[k]):
+            r2 = resid[k] * resid[k]
+            sq[n_upd] = min(r2, 900.0)
+            n_upd += 1
+            resid_ms[k] = 0.95 * resid_ms[k] + 0.05 * min(r2, 400.0)
+    rms = np.nan
+    if n_upd > 0:
+        rms = np.sqrt(nb_pairwise_sum(sq, 0, n_upd) / n_upd)
+    for k in range(m):
+        if lab[k] >= 0:
+            miss[k] = 0
+        else:
+            miss[k] += gap
+        s = marker_segment[k]
+        frozen_markers[k] = has_markers[s] and not seen[s]
+    for i in range(dof_segment.shape[0]):
+        s = dof_segment[i]
+        frozen_dofs[i] = has_markers[s] and not seen[s]
+    return n_back, rms
+
+
+def update_state_numpy(
+    lab: IntArray, marker_segment: IntArray, dof_segment: IntArray, has_markers: BoolArray, resid: FloatArray,
+    gap: int, reacq_after_frames: int, seg_lost: BoolArray, miss: IntArray, resid_ms: FloatArray,
+    frozen_dofs: BoolArray, frozen_markers: BoolArray,
+) -> tuple[int, float]:
+    """Reference of ``nb_update_state`` (the numpy code of ``Labeler._update_state``)."""
+    n_seg = has_markers.shape[0]
+    lm = lab >= 0
+    seen = np.bincount(marker_segment[lm], minlength=n_seg) > 0
+    back = seg_lost & seen
+    n_back = int(back.sum())
+    seg_lost &= ~back
+    seg_mask = marker_segment[None, :] == np.arange(n_seg)[:, None]
+    min_miss = np.where(seg_mask, miss[None, :], 10**9).min(axis=1)
+    seg_lost |= has_markers & ~seen & (min_miss + gap >= reacq_after_frames)
+    upd = lm & np.isfinite(resid)
+    rms = float("nan")
+    if upd.any():
+        rms = float(np.sqrt(np.mean(np.minimum(resid[upd] ** 2, 900.0))))
+    resid_ms[upd] = 0.95 * resid_ms[upd] + 0.05 * np.minimum(resid[upd] ** 2, 400.0)
+    miss[lm] = 0
+    miss[~lm] += gap
+    frozen_seg = has_markers & ~seen
+    frozen_dofs[:] = frozen_seg[dof_segment]
+    frozen_markers[:] = frozen_seg[marker_segment]
+    return n_back, rms
+
+
+@njit
+def nb_rigid_consistency(
+    lab: IntArray, points: FloatArray, pair_a: IntArray, pair_b: IntArray, pair_d: FloatArray,
+    resid_ms: FloatArray, rigid_tol_mm: float,
+) -> int:  # pragma: no cover - compiled
+    """``Labeler._rigid_consistency``: while labeled pairs on one rigid body break their model
+    distance (beyond max(rigid_tol, 3·residual RMS)), drop the marker in the most broken pairs
+    (ties: the larger total error, then the higher index). lab is changed in place; returns the
+    number of labels dropped."""
+    p = pair_a.shape[0]
+    m = lab.shape[0]
+    err = np.zeros(p)
+    bad = np.zeros(p, dtype=np.bool_)
+    n_bad = 0
+    for k in range(p):
+        a = lab[pair_a[k]]
+        b = lab[pair_b[k]]
+        if a < 0 or b < 0:
+            continue
+        dx = points[a, 0] - points[b, 0]
+        dy = points[a, 1] - points[b, 1]
+        dz = points[a, 2] - points[b, 2]
+        err[k] = abs(np.sqrt(dx * dx + dy * dy + dz * dz) - pair_d[k])
+        tol = max(rigid_tol_mm, 3.0 * np.sqrt(max(resid_ms[pair_a[k]], resid_ms[pair_b[k]])))
+        if err[k] > tol:
+            bad[k] = True
+            n_bad += 1
+    dropped = 0
+    cnt = np.zeros(m, dtype=np.int64)
+    tot_a = np.zeros(m)
+    tot_b = np.zeros(m)
+    while n_bad > 0:
+        cnt[:] = 0
+        tot_a[:] = 0.0
+        tot_b[:] = 0.0
+        for k in range(p):
+            if bad[k]:
+                cnt[pair_a[k]] += 1
+                cnt[pair_b[k]] += 1
+                tot_a[pair_a[k]] += err[k]
+                tot_b[pair_b[k]] += err[k]
+        worst = 0
+        for i in range(1, m):  # the last of the (cnt, tot) lexicographic order, stable
+            ti = tot_a[i] + tot_b[i]
+            tw = tot_a[worst] + tot_b[worst]
+            if cnt[i] > cnt[worst] or (cnt[i] == cnt[worst] and ti >= tw):
+                worst = i
+        lab[worst] = -1
+        dropped += 1
+        for k in range(p):
+            if bad[k] and (pair_a[k] == worst or pair_b[k] == worst):
+                bad[k] = False
+                n_bad -= 1
+    return dropped
+
+
+def rigid_consistency_numpy(
+    lab: IntArray, points: FloatArray, pair_a: IntArray, pair_b: IntArray, pair_d: FloatArray,
+    resid_ms: FloatArray, rigid_tol_mm: float,
+) -> int:
+    """Reference of ``nb_rigid_consistency`` (the numpy code of ``Labeler._rigid_consistency``)."""
+    if pair_a.size == 0:
+        return 0
+    a = lab[pair_a]
+    b = lab[pair_b]
+    ok = (a >= 0) & (b >= 0)
+    if not ok.any():
+        return 0
+    err = np.zeros(pair_a.size)
+    err[ok] = np.abs(np.linalg.norm(points[a[ok]] - points[b[ok]], axis=1) - pair_d[ok])
+    tol = np.maximum(rigid_tol_mm, 3.0 * np.sqrt(np.maximum(resid_ms[pair_a], resid_ms[pair_b])))
+    bad = ok & (err > tol)
+    dropped = 0
+    m = lab.shape[0]
+    while bad.any():
+        cnt = np.bincount(pair_a[bad], minlength=m) + np.bincount(pair_b[bad], minlength=m)
+        tot = np.bincount(pair_a[bad], weights=err[bad], minlength=m) + np.bincount(
+            pair_b[bad], weights=err[bad], minlength=m)
+        worst = int(np.lexsort((tot, cnt))[-1])
+        lab[worst] = -1
+        dropped += 1
+        bad &= (pair_a != worst) & (pair_b != worst)
+    return dropped
+
+
+@njit
+def nb_tight_sigma(
+    m: IntArray, base_sigma: FloatArray, resid_ms: FloatArray, rms_ema: float, sigma_tight_mm: float,
+    subject_rms_factor: float, resid_factor: float,
+) -> FloatArray:  # pragma: no cover - compiled
+    """``Labeler._tight_sigma`` for the markers m: the round-2 sigma from each marker's residual
+    history, floored by the subject's fit RMS, capped."""
+    out = np.empty(m.shape[0])
+    for i in range(m.shape[0]):
+        k = m[i]
+        floor = max(max(sigma_tight_mm, base_sigma[k]), subject_rms_factor * rms_ema)
+        s = max(floor, resid_factor * np.sqrt(resid_ms[k]))
+        out[i] = min(s, max(4.0 * sigma_tight_mm + base_sigma[k], floor))
+    return out
+
+
+@njit
+def nb_round2_sigma(
+    m: IntArray, marker_segment: IntArray, n_segments: int, miss: IntArray, base_sigma: FloatArray,
+    resid_ms: FloatArray, rms_ema: float, sigma_tight_mm: float, subject_rms_factor: float, resid_factor: float,
+    reacq_growth_mm: float, reacq_cap_mm: float,
+) -> FloatArray:  # pragma: no cover - compiled
+    """``Labeler._round2_sigma``: the tight sigma, widened (in quadrature) by the time unseen for
+    markers whose segment had no marker seen last frame."""
+    out = nb_tight_sigma(m, base_sigma, resid_ms, rms_ema, sigma_tight_mm, subject_rms_factor, resid_factor)
+    measured = np.zeros(n_segments, dtype=np.bool_)
+    for k in range(miss.shape[0]):
+        if miss[k] == 0:
+            measured[marker_segment[k]] = True
+    for i in range(m.shape[0]):
+        k = m[i]
+        extra = 0.0
+        if not measured[marker_segment[k]]:
+            extra = min(reacq_growth_mm * float(min(miss[k], 10**4)), reacq_cap_mm)
+        out[i] = np.sqrt(out[i] * out[i] + extra * extra)
+    return out
+
+
+@njit
+def nb_group_selection(
+    group_start: IntArray, group_members: IntArray, miss: IntArray, lab: IntArray, frame_index: int,
+    reacq_after_frames: int, long_lost_frames: int, long_lost_every: int, audit_frames: int,
+) -> tuple[IntArray, BoolArray, IntArray]:  # pragma: no cover - compiled
+    """The groups ``Labeler._search_lost_segments`` searches this frame: (sel, lost (G,), n_lab (G,)).
+
+    Group g's markers are group_members[group_start[g] : group_start[g + 1]]. Lost: all unseen
+    for reacq_after_frames (if unseen for long_lost_frames or more, only on every long_lost_every-th
+    frame, staggered); audited: partly labeled, size >= 2, every audit_frames-th frame (staggered)."""
+    ng = group_start.shape[0] - 1
+    lost = np.zeros(ng, dtype=np.bool_)
+    n_lab = np.zeros(ng, dtype=np.int64)
+    sel = np.empty(ng, dtype=np.int64)
+    n_sel = 0
+    every = max(long_lost_every, 1)
+    aud = max(audit_frames, 1)
+    for g in range(ng):
+        gmin = 10**9
+        nl = 0
+        for j in range(group_start[g], group_start[g + 1]):
+            k = group_members[j]
+            if miss[k] < gmin:
+                gmin = miss[k]
+            if lab[k] >= 0:
+                nl += 1
+        size = group_start[g + 1] - group_start[g]
+        n_lab[g] = nl
+        lo = gmin >= reacq_after_frames and (gmin < long_lost_frames or (frame_index + g) % every == 0)
+        lost[g] = lo
+        audit = nl > 0 and nl < size and size >= 2 and (frame_index + g) % aud == 0
+        if lo or audit:
+            sel[n_sel] = g
+            n_sel += 1
+    return sel[:n_sel].copy(), lost, n_lab

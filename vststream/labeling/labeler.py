@@ -88,6 +88,13 @@ class LabelerConfig:
     #: lost Free-jointed children: rigid-cluster tolerance (mm) and how far from the prediction (mean, mm).
     free_cluster_tol_mm: float = 30.0
     free_cluster_reach_mm: float = 250.0
+    #: a labeled Free-jointed child turned more than free_flip_deg from its neutral orientation
+    #: relative to its parent (a head labeled back to front) is re-matched every free_flip_every
+    #: frames (staggered); a rigid labeling within free_flip_accept_deg of neutral replaces it.
+    free_flip_deg: float = 100.0
+    free_flip_accept_deg: float = 60.0
+    free_flip_every: int = 6
+    flip_fit_iterations: int = 30
     #: a one-marker segment is re-acquired by the search only this close to its prediction (mm).
     single_search_mm: float = 60.0
     #: rigidity tolerance (mm) for a re-acquired marker against labeled markers of its segment.
@@ -156,6 +163,7 @@ class _Track:
     group_mask: BoolArray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))  # (G, M)
     rms_ema: float = 0.0  # running fit RMS of the subject (mm)
     free_children: list[tuple[int, IntArray]] = field(default_factory=list)  # Free non-root segments, >= 3 markers
+    free_rel0_R: list[FloatArray] = field(default_factory=list)  # their neutral child-to-parent rotations
     pair_a: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # marker pairs on one rigid body
     pair_b: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     pair_d: FloatArray = field(default_factory=lambda: np.zeros(0))  # their model distance (mm)
@@ -192,6 +200,7 @@ class Labeler:
             "rejected": 0,
             "absurd_points": 0,
             "segment_searches_found": 0,
+            "free_flips": 0,
             "rigid_drops": 0,
             "audit_relabels": 0,
         }
@@ -223,12 +232,16 @@ class Labeler:
             for s in range(skel.n_segments)
             if int(skel.parent[s]) >= 0 and int(skel.joint_type[s]) == 6 and int((skel.marker_segment == s).sum()) >= 3
         ]
+        ref_poses = forward(skel, skel.zero_state())
+        ref_R = ref_poses.seg2world_R[0]
+        free_rel0_R = [ref_R[int(skel.parent[c])].T @ ref_R[c] for c, _ in free_children]
         pair_a = np.asarray(pa, dtype=np.int64)
         pair_b = np.asarray(pb, dtype=np.int64)
         pair_d = np.linalg.norm(ref[pair_a] - ref[pair_b], axis=1) if pa else np.zeros(0)
         return _Track(
             name=name,
             free_children=free_children,
+            free_rel0_R=free_rel0_R,
             pair_a=pair_a,
             pair_b=pair_b,
             pair_d=pair_d,
@@ -409,6 +422,7 @@ class Labeler:
                 o += m.size
         # ---- segment re-acquisition: groups lost at the start of the frame are searched about their
         # joint centres (pose-independent, rigid); round-2 labels stand only when the search finds nothing
+        flipped: set[int] = set()  # tracks whose Free child was turned round: fit 2 runs long
         if tracked and n:
             taken = claimed2.copy()
             for i in tracked:
@@ -417,6 +431,8 @@ class Labeler:
             for i in tracked:
                 if self.tracks[i].free_children:
                     self._search_free_children(self.tracks[i], labels[i], fits1[i], points, taken)
+                    if self._check_free_flips(self.tracks[i], labels[i], fits1[i], points, taken):
+                        flipped.add(i)
                 self._search_lost_segments(self.tracks[i], labels[i], fits1[i], points, taken)
         # ---- rigidity: labels on one rigid body must keep their model distances (catches swaps)
         for i in tracked:
@@ -426,11 +442,15 @@ class Labeler:
         for i in tracked:
             t = self.tracks[i]
             lab = labels[i]
+            q_ref = np.asarray(fits1[i].q)
             if np.array_equal(lab, used1[i]) and (forced_l[i] is None):
                 fit = fits1[i]  # round 2 changed nothing: the first fit stands
             else:
                 ts = time.perf_counter_ns()
-                fit = self._fit_labels(t, lab, points, np.asarray(fits1[i].q), cfg.iterations_round2)
+                it2 = cfg.flip_fit_iterations if i in flipped else cfg.iterations_round2
+                fit = self._fit_labels(t, lab, points, q_ref, it2)
+                if i in flipped:
+                    q_ref = np.asarray(fit.q)  # the turned child's new pose is the reference
                 solve_ns += time.perf_counter_ns() - ts
             sig = self._tight_sigma(t, np.arange(t.skel.n_markers))
             limit = np.maximum(cfg.reject_sigma * sig, cfg.reject_floor_mm)
@@ -445,7 +465,7 @@ class Labeler:
                 self.stats["rejected"] += int(worst.sum())
                 lab[worst] = -1
                 ts = time.perf_counter_ns()
-                fit = self._fit_labels(t, lab, points, np.asarray(fits1[i].q), cfg.iterations_round2)
+                fit = self._fit_labels(t, lab, points, q_ref, cfg.iterations_round2)
                 solve_ns += time.perf_counter_ns() - ts
             res = np.asarray(fit.residuals, dtype=np.float64)
             bad = (lab >= 0) & np.isfinite(res) & (res > limit)
@@ -573,6 +593,58 @@ class Labeler:
             lab[sm] = cl
             taken[cl[cl >= 0]] = True
             self.stats["segment_searches_found"] += 1
+
+    def _free_turn_deg(self, t: _Track, g: int, lab_g: IntArray, points: FloatArray, parent_R: FloatArray) -> float:
+        """How far (degrees) the Free child ``g`` labeled ``lab_g`` is turned from its neutral
+        orientation relative to its parent (rigid fit of its model markers to the labeled points)."""
+        from vststream.labeling.assign import kabsch
+
+        sm = t.free_children[g][1]
+        ok = lab_g >= 0
+        rot, _ = kabsch(t.skel.marker_local[sm][ok], points[lab_g[ok]])
+        rel = t.free_rel0_R[g].T @ (parent_R.T @ rot)
+        cos = (float(np.trace(rel)) - 1.0) / 2.0
+        return float(np.degrees(np.arccos(min(1.0, max(-1.0, cos)))))
+
+    def _check_free_flips(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray, taken: BoolArray) -> bool:
+        """A Free-jointed child (pyCGM's Head, Thorax) has no joint limit in the fit, so a labeling
+        of its near-symmetric marker layout turned round (front markers on the back ones) fits as
+        well as the right one and never breaks a gate. A body does not turn a head or a thorax
+        round on its parent: a labeled child turned more than ``free_flip_deg`` from its neutral
+        orientation relative to its parent is re-matched (rigid cluster) and the labeling with as
+        many markers nearest to neutral is taken when it is within ``free_flip_accept_deg``.
+        Returns whether a labeling was replaced (fit 2 then runs ``flip_fit_iterations``)."""
+        cfg = self.config
+        changed = False
+        seg_R = np.asarray(fit.seg2world_R, dtype=np.float64)
+        for g, (c, sm) in enumerate(t.free_children):
+            if (self._frame_index + g) % max(cfg.free_flip_every, 1) != 0:
+                continue
+            had = lab[sm].copy()
+            n_had = int((had >= 0).sum())
+            if n_had < 3:
+                continue
+            parent_R = seg_R[int(t.skel.parent[c])]
+            if self._free_turn_deg(t, g, had, points, parent_R) <= cfg.free_flip_deg:
+                continue
+            avail = ~taken
+            avail[had[had >= 0]] = True
+            best: tuple[float, IntArray] | None = None
+            for n_m, _, cl in cluster_match(t.skel.marker_local[sm], points, avail, tol_mm=cfg.free_cluster_tol_mm,
+                                            max_results=8):
+                if n_m < n_had:
+                    continue
+                turn = self._free_turn_deg(t, g, cl, points, parent_R)
+                if turn <= cfg.free_flip_accept_deg and (best is None or turn < best[0]):
+                    best = (turn, cl)
+            if best is None:
+                continue
+            taken[had[had >= 0]] = False
+            lab[sm] = best[1]
+            taken[best[1][best[1] >= 0]] = True
+            self.stats["free_flips"] += 1
+            changed = True
+        return changed
 
     def _search_lost_segments(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray, taken: BoolArray) -> None:
         """Search lost groups (every frame) and audit partly labeled ones (every ``audit_frames``,

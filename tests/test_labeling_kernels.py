@@ -137,7 +137,7 @@ def test_predictor_numba_equals_numpy(skel: Skeleton) -> None:
 
 def test_pairwise_sum_matches_numpy_mean() -> None:
     rng = np.random.default_rng(11)
-    for n in [*range(1, 140), 257, 1000]:
+    for n in [*range(1, 300), 513, 1000, 4099, 70001]:
         a = rng.random(n) * rng.uniform(1.0, 1000.0)
         assert nb_pairwise_sum(a, 0, n) / n == np.mean(a)
 

@@ -101,43 +101,87 @@ def nb_prediction_sigma(
 
 
 @njit
-def nb_pairwise_sum(a: FloatArray, lo: int, n: int) -> float:  # pragma: no cover - compiled
-    """Sum of a[lo : lo + n] in numpy's pairwise order (``np.add.reduce`` on a contiguous
-    float64 vector), so that means computed here equal numpy's bit for bit."""
+def _pairwise_leaf(a: FloatArray, lo: int, n: int) -> float:  # pragma: no cover - compiled
+    """numpy's pairwise sum of a block of at most 128 entries (8 partial sums)."""
     if n < 8:
         res = 0.0
         for i in range(lo, lo + n):
             res += a[i]
-        return res
-    if n <= 128:
-        r0 = a[lo]
-        r1 = a[lo + 1]
-        r2 = a[lo + 2]
-        r3 = a[lo + 3]
-        r4 = a[lo + 4]
-        r5 = a[lo + 5]
-        r6 = a[lo + 6]
-        r7 = a[lo + 7]
-        i = 8
-        while i < n - (n % 8):
-            r0 += a[lo + i]
-            r1 += a[lo + i + 1]
-            r2 += a[lo + i + 2]
-            r3 += a[lo + i + 3]
-            r4 += a[lo + i + 4]
-            r5 += a[lo + i + 5]
-            r6 += a[lo + i + 6]
-            r7 += a[lo + i + 7]
-            i += 8
-        res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
-        while i < n:
-            res += a[lo + i]
-            i += 1
         return float(res)
-    n2 = n // 2
-    n2 -= n2 % 8
-    total: float = nb_pairwise_sum(a, lo, n2) + nb_pairwise_sum(a, lo + n2, n - n2)
-    return total
+    r0 = a[lo]
+    r1 = a[lo + 1]
+    r2 = a[lo + 2]
+    r3 = a[lo + 3]
+    r4 = a[lo + 4]
+    r5 = a[lo + 5]
+    r6 = a[lo + 6]
+    r7 = a[lo + 7]
+    i = 8
+    while i < n - (n % 8):
+        r0 += a[lo + i]
+        r1 += a[lo + i + 1]
+        r2 += a[lo + i + 2]
+        r3 += a[lo + i + 3]
+        r4 += a[lo + i + 4]
+        r5 += a[lo + i + 5]
+        r6 += a[lo + i + 6]
+        r7 += a[lo + i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return float(res)
+
+
+#: Depth bound of the pairwise-sum stack (halving from 2**63 entries to 128 takes < 64 levels).
+_PAIRWISE_STACK = 64
+
+
+@njit
+def nb_pairwise_sum(a: FloatArray, lo: int, n: int) -> float:  # pragma: no cover - compiled
+    """Sum of a[lo : lo + n] in numpy's pairwise order (``np.add.reduce`` on a contiguous
+    float64 vector), so that means computed here equal numpy's bit for bit. Iterative (an explicit
+    stack): numba's on-disk cache does not reload recursive functions safely."""
+    if n <= 128:
+        return _pairwise_leaf(a, lo, n)
+    s_lo = np.empty(_PAIRWISE_STACK, dtype=np.int64)
+    s_n = np.empty(_PAIRWISE_STACK, dtype=np.int64)
+    s_stage = np.empty(_PAIRWISE_STACK, dtype=np.int64)
+    vals = np.empty(_PAIRWISE_STACK + 1)
+    top = 0
+    nv = 0
+    s_lo[0] = lo
+    s_n[0] = n
+    s_stage[0] = 0
+    while top >= 0:
+        cl = s_lo[top]
+        cn = s_n[top]
+        if cn <= 128:
+            vals[nv] = _pairwise_leaf(a, cl, cn)
+            nv += 1
+            top -= 1
+            continue
+        n2 = cn // 2
+        n2 -= n2 % 8
+        st = s_stage[top]
+        if st == 0:  # the left half first
+            s_stage[top] = 1
+            top += 1
+            s_lo[top] = cl
+            s_n[top] = n2
+            s_stage[top] = 0
+        elif st == 1:  # then the right half
+            s_stage[top] = 2
+            top += 1
+            s_lo[top] = cl + n2
+            s_n[top] = cn - n2
+            s_stage[top] = 0
+        else:  # both done: left + right
+            nv -= 1
+            vals[nv - 1] = vals[nv - 1] + vals[nv]
+            top -= 1
+    return float(vals[0])
 
 
 @njit

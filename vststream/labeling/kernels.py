@@ -1,12 +1,25 @@
 """Compiled (numba) kernels of the labeler's per-frame hot path, each with the same contract as
-the numpy code it replaces (the numpy code stays as the reference; the tests compare them).
+the numpy code it replaces (the numpy code stays as the reference; the tests compare them bit
+for bit: ``tests/test_labeling_kernels.py``).
+
+Used by ``predict.py`` and ``assign.py``:
 
 - ``nb_predict``: ``Predictor.predict`` (damped constant velocity, rotation-wrap guard, locks).
 - ``nb_update``: ``Predictor.update`` (gap rescaling, frozen entries).
 - ``nb_prediction_sigma``: ``predict.prediction_sigma``.
 
-All take and return float64 / int64 / bool arrays; outputs are written into arrays the caller
-owns, so nothing is allocated per frame except what the caller keeps.
+For ``labeler.py`` (one compiled call instead of 5–20 small numpy calls each):
+
+- ``nb_update_state``: the bookkeeping of ``Labeler._update_state`` (segments seen / lost /
+  re-acquired, residual history, miss counters, fit RMS, frozen masks for the predictor);
+  ``update_state_numpy`` is its reference.
+- ``nb_rigid_consistency``: ``Labeler._rigid_consistency`` (``rigid_consistency_numpy``).
+- ``nb_tight_sigma`` / ``nb_round2_sigma``: ``Labeler._tight_sigma`` / ``_round2_sigma``.
+- ``nb_group_selection``: the groups ``Labeler._search_lost_segments`` searches this frame
+  (groups as ``group_start`` / ``group_members`` instead of the (G, M) ``group_mask``).
+- ``nb_pairwise_sum``: numpy's pairwise summation order, so means equal numpy's bit for bit.
+
+Inputs are float64 / int64 / bool C-contiguous arrays; in-place outputs are arrays the caller owns.
 """
 
 from __future__ import annotations

@@ -45,6 +45,20 @@ def test_process_unlabeled_static_trial_report(tmp_path: Path, capsys: pytest.Ca
     text = capsys.readouterr().out
     assert "frames: 40" in text and "solve: mean" in text and "residual RMS" in text
     assert "occluded-segment frames" in text and "labeling vs file labels: correct" in text
+    # the per-marker line adds up to the summary's wrong and missed percentages
+    summary = next(x for x in text.splitlines() if x.startswith("labeling vs file labels"))
+    nums = summary.replace(",", " ").replace(";", " ").split()
+    wrong_pct = float(nums[nums.index("wrong") + 1])
+    missed_pct = float(nums[nums.index("missed") + 1])
+    visible = int(nums[nums.index("of") + 1])
+    per = next(x for x in text.splitlines() if x.startswith("labeling per marker"))
+    if "every visible marker correct" in per:
+        assert wrong_pct == 0.0 and missed_pct == 0.0
+    else:
+        items = per.split(": ", 1)[1].split(", ")
+        w = sum(int(it.split()[2]) for it in items)
+        m = sum(int(it.split()[4]) for it in items)
+        assert abs(100.0 * w / visible - wrong_pct) < 0.006 and abs(100.0 * m / visible - missed_pct) < 0.006
     lines = [orjson.loads(x) for x in out.read_text().splitlines()]
     assert len(lines) == 40
     from vststream.kinematics import compile as compile_model

@@ -210,6 +210,9 @@ class _Tally:
     missed: int = 0
     visible: int = 0
     ghosts_taken: int = 0
+    #: per (subject, marker): frames labeled wrong and frames missed while visible
+    marker_wrong: dict[tuple[int, int], int] = field(default_factory=dict)
+    marker_missed: dict[tuple[int, int], int] = field(default_factory=dict)
 
 
 def _score(pf: PoseFrame, frame: MarkerFrame, truth: IntArray, tally: _Tally) -> None:
@@ -230,7 +233,27 @@ def _score(pf: PoseFrame, frame: MarkerFrame, truth: IntArray, tally: _Tally) ->
         tally.correct += int(np.sum(vis & (got == want)))
         tally.wrong += int(np.sum(vis & (got >= 0) & (got != want)))
         tally.missed += int(np.sum(vis & (got < 0)))
+        for m in np.flatnonzero(vis & (got >= 0) & (got != want)):
+            tally.marker_wrong[(k, int(m))] = tally.marker_wrong.get((k, int(m)), 0) + 1
+        for m in np.flatnonzero(vis & (got < 0)):
+            tally.marker_missed[(k, int(m))] = tally.marker_missed.get((k, int(m)), 0) + 1
         tally.ghosts_taken += int(np.sum((got >= 0) & ~vis))
+
+
+def _marker_breakdown(tally: _Tally, subjects: list[tuple[str, Skeleton]]) -> str:
+    """One line: each marker labeled wrong or missed in some frame, worst first, as
+    ``[subject:]NAME wrong W missed M`` (frames), so a report says where labeling fails."""
+    keys = set(tally.marker_wrong) | set(tally.marker_missed)
+    if not keys:
+        return "labeling per marker: every visible marker correct in every frame"
+    rows = sorted(keys, key=lambda km: -(tally.marker_wrong.get(km, 0) + tally.marker_missed.get(km, 0)))
+    parts = []
+    for k, m in rows:
+        name = subjects[k][1].marker_names[m]
+        if len(subjects) > 1:
+            name = f"{subjects[k][0]}:{name}"
+        parts.append(f"{name} wrong {tally.marker_wrong.get((k, m), 0)} missed {tally.marker_missed.get((k, m), 0)}")
+    return "labeling per marker (frames): " + ", ".join(parts)
 
 
 def run(args: argparse.Namespace, *, out_stream: TextIO | None = None) -> int:
@@ -308,4 +331,5 @@ def run(args: argparse.Namespace, *, out_stream: TextIO | None = None) -> int:
         print(f"labeling vs file labels: correct {100.0 * tally.correct / v:.2f} %, wrong {100.0 * tally.wrong / v:.2f} %, "
               f"missed {100.0 * tally.missed / v:.2f} % of {tally.visible} visible markers; "
               f"{tally.ghosts_taken} unlabeled points taken as markers", file=stdout)
+        print(_marker_breakdown(tally, subjects), file=stdout)
     return 0

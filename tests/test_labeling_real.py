@@ -2,10 +2,12 @@
 
 Issue 4 asks for >= 99.5 % of visible markers correct on these trials; that is NOT reached. The
 figures pinned here are the ones the labeler reaches now (seed 0, every frame), so that a change
-that loses them fails; the remaining misses are the wrists and hands (each forearm's two wrist
-markers fit the model about as well swapped, see the labeler's report in the project notes),
-one arm of 59993 whose boot put the elbow on the shoulder's point, and the thorax CLAV of Robo
-(20-30 mm from the model's layout). Each case also checks the one thing fixed for it.
+that loses them fails. What is still missed or wrong (``process --report`` prints it per marker):
+the wrist pairs (WRA/WRB) and hands of most arms (the forearm's joint centre, set by a one-marker
+upper arm, is 20-50 mm off, so the shell search about it fails; and on Sample's right arm the
+model fits the two wrist markers better swapped than as the file labels them), the right arm of
+59993 (its elbow label sits on the shoulder's point from the boot on), the Robo thorax's CLAV
+(20-30 mm from the model's layout). The 59993 head, labeled back to front before, is checked.
 """
 
 from __future__ import annotations

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import http.client
+import itertools
 
 import orjson
 import pytest
@@ -276,3 +277,53 @@ async def test_client_that_never_answers_pings_is_dropped() -> None:
             assert pub.client_count == 1
     finally:
         await pub.aclose()
+
+
+async def test_slow_reader_on_latest_gets_fresh_frames_not_a_backlog() -> None:
+    """A reader slower than the stream skips frames; what it reads stays near the newest frame.
+
+    Kernel socket buffers would otherwise hold hundreds of stale frames for it (the server's
+    send buffer and vststream.client's receive buffer are both capped for that reason).
+    """
+    from vststream.client import Client
+
+    pub = await _publisher()
+    published = 0
+    stop = asyncio.Event()
+
+    async def produce() -> None:
+        nonlocal published
+        while not stop.is_set():
+            pub.publish(pose_frame(SKEL, published))
+            published += 1
+            await asyncio.sleep(0.001)
+
+    try:
+        async with Client(pub.url, rate="latest") as client:
+            task = asyncio.create_task(produce())
+            behind: list[int] = []
+            got: list[int] = []
+            async for f in client:
+                got.append(f.frame)
+                behind.append(published - 1 - f.frame)
+                if len(got) >= 150:
+                    break
+                await asyncio.sleep(0.02)  # a reader ~20× slower than the stream
+            stop.set()
+            await task
+    finally:
+        await pub.aclose()
+    assert len(set(got)) == len(got) and got == sorted(got)
+    assert published > 5 * len(got), "the stream was not faster than the reader"
+    # frames buffered between server and reader come in unbroken runs; latest-wins shows as jumps.
+    # The runs are bounded by the capped buffers (a few dozen frames; measured 13-47 here), not by the
+    # kernel's autotuned MBs (before the caps: one unbroken run, seconds behind).
+    runs, run = [], 1
+    for a, b in itertools.pairwise(got):
+        if b == a + 1:
+            run += 1
+        else:
+            runs.append(run)
+            run = 1
+    runs.append(run)
+    assert len(runs) >= 3 and max(runs) <= 80, runs

@@ -17,7 +17,9 @@ comes with the default fields.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
+import socket
 import time
 from collections.abc import AsyncIterator, Sequence
 from dataclasses import dataclass
@@ -38,6 +40,14 @@ BACKOFF_FIRST_S = 0.2
 BACKOFF_MAX_S = 5.0
 #: Largest server message accepted by the client (bytes).
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+#: Messages websockets may hold for us before it stops reading the socket.
+RECEIVE_QUEUE_FRAMES = 4
+#: Kernel receive buffer of the connection (SO_RCVBUF, bytes). TCP buffers what a slow reader has
+#: not read yet: with the kernel's autotuned buffers (MB on loopback) a reader that falls behind
+#: gets frames seconds old even with ``rate: "latest"``, and the server can't see it. A small buffer
+#: lets the server's latest-wins mailbox skip frames for us instead (measured: lag bounded under
+#: 1 s instead of growing past 6 s at 50 reads/s of a 240 Hz stream).
+RECEIVE_BUFFER_BYTES = 16 * 1024
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
@@ -229,13 +239,14 @@ class Client:
         try:
             ws = await connect(
                 self.url, additional_headers=headers, compression=None, max_size=MAX_MESSAGE_BYTES,
-                open_timeout=self.open_timeout_s,
+                open_timeout=self.open_timeout_s, max_queue=RECEIVE_QUEUE_FRAMES,
             )
         except InvalidStatus as exc:
             code = exc.response.status_code
             if code in (401, 403):
                 raise ClientError(f"{self.url}: server refused the connection (HTTP {code})") from exc
             raise
+        _bound_receive_buffer(ws, RECEIVE_BUFFER_BYTES)
         self._ws = ws
         self.connects += 1
         if not self._default_sub:
@@ -299,3 +310,11 @@ async def wait_for_server(url: str, timeout_s: float = 10.0) -> None:
             last = exc
             await asyncio.sleep(0.1)
     raise TimeoutError(f"{url} did not accept a connection within {timeout_s} s: {last}")
+
+
+def _bound_receive_buffer(ws: ClientConnection, nbytes: int) -> None:
+    sock = ws.transport.get_extra_info("socket")
+    if sock is None:
+        return
+    with contextlib.suppress(OSError):
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, nbytes)

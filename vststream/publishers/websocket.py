@@ -25,6 +25,7 @@ import hmac
 import http
 import importlib
 import logging
+import socket
 import ssl
 import time
 from collections import deque
@@ -67,8 +68,12 @@ DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024
 CONTROL_QUEUE_BOUND = 16
 #: A send that takes longer than this means the peer stopped reading: the connection is aborted.
 DEFAULT_STALL_TIMEOUT_S = 3.0
-#: Transport high-water mark per client (bytes): at most this is buffered for a slow client.
-DEFAULT_WRITE_LIMIT = 64 * 1024
+#: Transport high-water mark per client (bytes): at most this is buffered for a slow client
+#: (a few frames; more only delays a slow reader with stale frames).
+DEFAULT_WRITE_LIMIT = 16 * 1024
+#: Kernel send buffer per client socket (bytes, SO_SNDBUF; the kernel doubles it): bounds how many
+#: stale frames can sit between the server and a slow reader.
+DEFAULT_SOCKET_SEND_BUFFER = 16 * 1024
 #: A connection that stays CLOSING this long (its peer does not answer the close) is aborted.
 CLOSING_ABORT_S = 2.0
 #: On shutdown, clients that have not completed the closing handshake after this are aborted (s).
@@ -94,6 +99,7 @@ class WebSocketSettings:
     ping_timeout_s: float | None = 5.0
     stall_timeout_s: float = DEFAULT_STALL_TIMEOUT_S
     write_limit: int = DEFAULT_WRITE_LIMIT
+    socket_send_buffer: int = DEFAULT_SOCKET_SEND_BUFFER
     max_clients: int = DEFAULT_MAX_CLIENTS
 
 
@@ -122,7 +128,9 @@ class _Client:
         """Send or queue one frame; returns False when it replaced an unsent one.
 
         Fast path (the broadcast pattern): when the relay is idle, nothing is queued and the
-        transport has room, the frame is written to the connection right here, synchronously.
+        transport has flushed everything to the kernel, the frame is written to the connection
+        right here, synchronously. A client whose bytes are still waiting takes the slot, so
+        stale frames never pile up in user space for a slow reader.
         Otherwise it goes to the one-frame slot and the relay task sends it (latest wins).
         """
         sub = self.sub
@@ -137,7 +145,7 @@ class _Client:
             and not self.dropped_pending
             and ws.protocol.state is State.OPEN
             and ws.send_in_progress is None
-            and ws.transport.get_write_buffer_size() <= write_limit
+            and ws.transport.get_write_buffer_size() == 0
         ):
             try:
                 if sub.format == FORMAT_BINARY:
@@ -373,6 +381,7 @@ class WebSocketPublisher(Publisher):
     # -- one client ------------------------------------------------------------------------
 
     async def _handler(self, ws: ServerConnection) -> None:
+        _bound_kernel_buffer(ws, self.settings.socket_send_buffer)
         client = _Client(ws)
         client.post(self._hello, essential=True)
         self._clients.add(client)
@@ -451,6 +460,24 @@ class WebSocketPublisher(Publisher):
                         c.closing_since = now
                     elif now - c.closing_since > CLOSING_ABORT_S:
                         ws.transport.abort()
+
+
+def _bound_kernel_buffer(ws: ServerConnection, nbytes: int) -> None:
+    """Cap the kernel's send buffer of one client socket.
+
+    Without it the kernel (several MB on loopback, autotuned) swallows frames a slow client has
+    not read, the user-space write buffer never fills, and "latest" or "all" with drops turns
+    into an ever-growing backlog of stale frames (measured: 6 s behind after 8 s of reading at
+    50 frames/s from a 240 Hz stream). With the cap the backlog stays at a few frames and the
+    one-frame mailbox does its job.
+    """
+    if nbytes <= 0:
+        return
+    sock = ws.transport.get_extra_info("socket")
+    if sock is None:
+        return
+    with contextlib.suppress(OSError):
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, nbytes)
 
 
 def _binary(enc: FrameEncoder, sub: Subscription) -> bytes:

@@ -28,7 +28,7 @@ from typing import Any, Self
 
 import orjson
 from websockets.asyncio.client import ClientConnection, connect
-from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
+from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus, InvalidURI
 
 from vststream.errors import VstStreamError
 from vststream.frames import now_us
@@ -220,7 +220,11 @@ class Client:
         self._closed = False
 
     async def __aenter__(self) -> Self:
-        await self._connect()
+        try:
+            await self._connect()
+        except (OSError, TimeoutError) as exc:
+            reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else (str(exc) or type(exc).__name__)
+            raise ClientError(f"{self.url}: cannot connect: {reason} (is `vststream serve` running there?)") from None
         return self
 
     async def __aexit__(
@@ -241,6 +245,8 @@ class Client:
                 self.url, additional_headers=headers, compression=None, max_size=MAX_MESSAGE_BYTES,
                 open_timeout=self.open_timeout_s, max_queue=RECEIVE_QUEUE_FRAMES,
             )
+        except (InvalidURI, ValueError) as exc:
+            raise ClientError(f"{self.url!r} is not a WebSocket URL (ws://HOST:PORT or wss://HOST:PORT): {exc}") from None
         except InvalidStatus as exc:
             code = exc.response.status_code
             if code in (401, 403):

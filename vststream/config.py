@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from vststream.errors import ConfigError, SourceError
+from vststream.errors import ConfigError, SourceError, VstStreamError
 from vststream.sources.base import SourceUrl
 
 DEMO_MODEL = "demo"
@@ -70,6 +70,8 @@ def _host_port(v: Any) -> str | None:
 def _host_ports(v: Any) -> str | None:
     for i, item in enumerate(v):
         err = _host_port(item)
+        if not err and parse_host_port(item)[1] == 0:
+            err = "port 0 is not a destination (give the receiver's port)"
         if err:
             return f"entry {i} ({item!r}): {err}"
     return None
@@ -327,6 +329,10 @@ def build(
         known = _known_schemes()
         if known and parsed.scheme not in known:
             problems.append(f"sources[{i}]: unknown scheme {parsed.scheme!r} in {url!r} (known: {', '.join(sorted(known))})")
+            continue
+        problem = _source_problem(url)
+        if problem:
+            problems.append(f"sources[{i}]: {problem}")
     if not values[""]["models"]:
         problems.append("models: at least one model is needed")
     if check_files:
@@ -349,6 +355,17 @@ def build(
     if problems:
         raise ConfigError(problems)
     return Config(values=values, origin=origin)
+
+
+def _source_problem(url: str) -> str | None:
+    """Build (never open) the source, so a bad port or parameter is reported with the rest."""
+    from vststream.sources.registry import open_source
+
+    try:
+        open_source(url)
+    except VstStreamError as exc:
+        return str(exc)
+    return None
 
 
 def _known_schemes() -> set[str]:

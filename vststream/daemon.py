@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import importlib
 import logging
 import os
@@ -21,8 +22,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from vststream.config import DEMO_MODEL, Config, parse_host_port
-from vststream.errors import ConfigError, VstStreamError
+from vststream.config import Config, parse_host_port
+from vststream.errors import VstStreamError
 from vststream.frames import PoseFrame
 from vststream.kinematics.tree import Skeleton
 from vststream.metrics import Registry
@@ -61,16 +62,20 @@ def load_subjects(models: Sequence[str], templates: dict[str, Any] | None = None
     from vststream import kinematics, template
 
     out: list[Subject] = []
+    seen: dict[str, int] = {}
     for m in models:
-        model = template.load_demo() if m == DEMO_MODEL else template.load(m)
+        model = template.load_spec(m)
         skel = kinematics.compile(model)
-        out.append(Subject(name=skel.name, skeleton=skel))
+        # the same model twice (two people in one suit size) gets numbered names, as in the
+        # simulator: Demo, Demo2
+        base = skel.name or "Subject"
+        seen[base] = seen.get(base, 0) + 1
+        name = base if seen[base] == 1 else f"{base}{seen[base]}"
+        if name != skel.name:
+            skel = dataclasses.replace(skel, name=name)
+        out.append(Subject(name=name, skeleton=skel))
         if templates is not None:
-            templates[skel.name] = model
-    names = [s.name for s in out]
-    dup = sorted({n for n in names if names.count(n) > 1})
-    if dup:
-        raise ConfigError([f"models: subject name(s) {dup} appear more than once"])
+            templates[name] = model
     return out
 
 

@@ -23,7 +23,7 @@ from vststream.calibration.calibrate import CalibrationOptions, calibrate_from_f
 from vststream.errors import CalibrationError, VstStreamError
 from vststream.kinematics.forward import forward
 from vststream.kinematics.tree import Skeleton
-from vststream.template import TemplateModel, load
+from vststream.template import TemplateModel, load_spec
 
 NAME = "calibrate"
 HELP = "calibrate a subject from a static trial: template (.vst/.vsk) + static trial -> subject .vsk"
@@ -216,7 +216,7 @@ def _label(clouds: list[FloatArray], name: str, skel: Skeleton, rate: float) -> 
 
 
 def run(args: argparse.Namespace) -> int:
-    model = load(args.model)
+    model = load_spec(args.model)
     model = _with_values(model, list(args.set))
     out = Path(args.output)
     subject = args.name or out.stem

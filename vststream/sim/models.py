@@ -12,10 +12,10 @@ from collections.abc import Sequence
 from vststream.errors import TemplateError
 from vststream.kinematics.compile import compile as compile_model
 from vststream.kinematics.tree import Skeleton
-from vststream.template import load, load_demo
+from vststream.template import DEMO_SPEC as DEMO
+from vststream.template import load_spec
 
 #: The name that means the bundled demo model.
-DEMO = "demo"
 
 
 def load_model(paths: str | Sequence[str] | None = None) -> list[tuple[str, Skeleton]]:
@@ -31,7 +31,7 @@ def load_model(paths: str | Sequence[str] | None = None) -> list[tuple[str, Skel
     out: list[tuple[str, Skeleton]] = []
     seen: dict[str, int] = {}
     for item in items:
-        model = load_demo() if item.lower() == DEMO else load(item)
+        model = load_spec(item)
         skel = compile_model(model)
         if skel.n_segments == 0:
             raise TemplateError("the model has no segments: nothing to simulate", path=item)

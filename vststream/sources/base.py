@@ -72,7 +72,11 @@ class SourceUrl:
 
     @classmethod
     def parse(cls, url: str) -> SourceUrl:
-        parts = urlsplit(url)
+        try:
+            parts = urlsplit(url)
+            parts.port  # noqa: B018 - validates the port (range, digits) now, not at open time
+        except ValueError as exc:
+            raise SourceError(f"source URL {url!r} is malformed: {exc}") from None
         if not parts.scheme:
             raise SourceError(f"source URL {url!r} has no scheme (e.g. udp://127.0.0.1:9000)")
         query: dict[str, str] = {}

@@ -25,8 +25,19 @@ def load_demo() -> TemplateModel:
     return parse_bytes(demo_bytes(), "Demo.vst")
 
 
+#: The model name every command accepts for the bundled demo subject.
+DEMO_SPEC = "demo"
+
+
+def load_spec(spec: str) -> TemplateModel:
+    """A model as users name it on a command line or in a config: ``demo`` (any case) is the
+    bundled demo subject, anything else a path to a .vst/.vsk file."""
+    return load_demo() if spec.strip().lower() == DEMO_SPEC else load(spec)
+
+
 __all__ = [
     "DEMO_NAME",
+    "DEMO_SPEC",
     "MAX_TEMPLATE_BYTES",
     "Expr",
     "Joint",
@@ -41,6 +52,7 @@ __all__ = [
     "evaluate",
     "load",
     "load_demo",
+    "load_spec",
     "parse_bytes",
     "parse_expression",
     "parse_vector",

@@ -89,7 +89,7 @@ def _frames_slice(text: str | None, n: int) -> slice:
 
 def load_models(paths: list[str]) -> list[tuple[str, Skeleton]]:
     from vststream.kinematics import compile as compile_model
-    from vststream.template import load
+    from vststream.template import DEMO_SPEC, load_spec
 
     if len(paths) > MAX_MODELS:
         raise ProcessError(f"{len(paths)} models is over the limit of {MAX_MODELS}")
@@ -97,14 +97,15 @@ def load_models(paths: list[str]) -> list[tuple[str, Skeleton]]:
     names: set[str] = set()
     for p in paths:
         path = Path(p)
-        if not path.is_file():
-            raise ProcessError(f"model {p!r} does not exist")
-        skel = compile_model(load(path))
+        if p.strip().lower() != DEMO_SPEC and not path.is_file():
+            what = "is a directory, not a model file" if path.is_dir() else "does not exist"
+            raise ProcessError(f"model {p!r} {what}")
+        skel = compile_model(load_spec(p))
         base = skel.name or path.stem
         name = base
         k = 2
-        while name in names:
-            name = f"{base}_{k}"
+        while name in names:  # the same model twice: Demo, Demo2 (as serve and the simulator name them)
+            name = f"{base}{k}"
             k += 1
         names.add(name)
         out.append((name, skel))
@@ -263,7 +264,10 @@ def run(args: argparse.Namespace, *, out_stream: TextIO | None = None) -> int:
     subjects = load_models(list(args.model))
     path = Path(args.input)
     if not path.is_file():
-        raise ProcessError(f"input {args.input!r} does not exist")
+        what = "is a directory, not a recording" if path.is_dir() else "does not exist"
+        raise ProcessError(f"input {args.input!r} {what}")
+    if args.rate is not None and not args.rate > 0:
+        raise ProcessError(f"--rate {args.rate:g}: the capture rate must be a positive number of Hz")
     suffix = path.suffix.lower()
     if suffix == ".c3d":
         inp = read_c3d_input(path, subjects, unlabeled=bool(args.unlabeled), sel=args.frames, seed=int(args.seed),

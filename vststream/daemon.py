@@ -22,6 +22,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from vststream.config import Config, parse_host_port
 from vststream.errors import VstStreamError
 from vststream.frames import PoseFrame
@@ -99,10 +101,38 @@ def marker_positions_of(skel: Skeleton) -> dict[str, MarkerPlacement]:
 
 
 def default_processor_factory(subjects: Sequence[Subject]) -> Processor:
-    """The labeler + solver (``vststream.labeling.processor.FrameProcessor``)."""
+    """The labeler + solver (``vststream.labeling.processor.FrameProcessor``), warmed up."""
     mod = importlib.import_module("vststream.labeling.processor")
     proc: Processor = mod.FrameProcessor([(s.name, s.skeleton) for s in subjects])
+    _warm_up(proc, [s.skeleton for s in subjects])
+    for s in subjects:  # start the real stream from nothing
+        proc.replace_subject(s.name, s.skeleton)  # type: ignore[attr-defined]
     return proc
+
+
+def _warm_up(proc: Any, skeletons: Sequence[Skeleton]) -> None:
+    """Run the processor over a few frames of the models' neutral poses before the stream starts.
+
+    The first frames load (or compile) the numba kernels and fill caches: hundreds of ms that would
+    otherwise be published as the first real frame's solve time. The caller then resets every
+    subject, so the stream starts from nothing.
+    """
+    from vststream.frames import MarkerFrame
+    from vststream.kinematics import forward
+
+    clouds = []
+    for k, skel in enumerate(skeletons):
+        pts = forward(skel, skel.zero_state()).markers[0]
+        clouds.append(pts + np.array([1500.0 * k, 0.0, 0.0]))
+    points = np.concatenate(clouds) if clouds else np.zeros((0, 3))
+    t0 = time.perf_counter()
+    for i in range(WARM_UP_FRAMES):
+        proc.process(MarkerFrame.create(points, frame=i, t_capture_us=i * 4167, t_receive_us=0))
+    log.debug("processor warmed up in %.0f ms", (time.perf_counter() - t0) * 1e3)
+
+
+#: Frames a throwaway processor sees before the real one starts (compiles and caches the kernels).
+WARM_UP_FRAMES = 5
 
 
 def default_source_factory(url: str) -> Callable[[], Source]:

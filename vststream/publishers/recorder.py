@@ -26,7 +26,14 @@ from vststream.frames import MarkerFrame, PoseFrame, now_us
 from vststream.metrics import Registry
 from vststream.publishers.base import Publisher, SubjectTopology
 from vststream.wire import recording, vstm
-from vststream.wire.pose_json import FIELDS, FrameEncoder, Subscription, encode_hello, topology_object
+from vststream.wire.pose_json import (
+    FIELDS,
+    SERVER_NAME,
+    FrameEncoder,
+    Subscription,
+    encode_hello,
+    topology_object,
+)
 
 log = logging.getLogger(__name__)
 
@@ -171,7 +178,7 @@ class RecordPublisher(Publisher):
             )
             for t in self.topology
         ]
-        self._hello = encode_hello(server="vststream", subjects=objs) + b"\n"
+        self._hello = encode_hello(server=SERVER_NAME, subjects=objs) + b"\n"
         if self._solved is not None and self._solved.fd >= 0:
             self._solved.add(self._hello)
 

@@ -40,7 +40,6 @@ from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 from websockets.protocol import State
 
-from vststream import __version__
 from vststream.errors import PublisherError
 from vststream.frames import PoseFrame, now_us
 from vststream.metrics import Registry
@@ -49,6 +48,7 @@ from vststream.wire import pose_binary
 from vststream.wire.pose_json import (
     DEFAULT_SUBSCRIPTION,
     FORMAT_BINARY,
+    SERVER_NAME,
     ClientMessageError,
     FrameEncoder,
     MarkerPlacement,
@@ -82,7 +82,6 @@ SHUTDOWN_TIMEOUT_S = 1.0
 DEFAULT_MAX_CLIENTS = 2000
 #: How often the watchdog looks for stalled clients (s).
 WATCHDOG_PERIOD_S = 0.5
-SERVER_NAME = f"vststream {__version__}"
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

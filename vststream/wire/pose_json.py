@@ -22,10 +22,13 @@ from typing import Any
 import numpy as np
 import orjson
 
+from vststream import __version__
 from vststream.frames import PoseFrame, SubjectPose
 from vststream.geometry.rotations import matrix_to_quat
 
 PROTOCOL_VERSION = 1
+#: What the hello's ``server`` field says, live and in recordings.
+SERVER_NAME = f"vststream {__version__}"
 #: Fields a client may subscribe to.
 FIELDS = ("segments", "markers", "unlabeled", "local")
 #: Fields sent when a client does not subscribe (``local`` is opt-in: it doubles the frame size).

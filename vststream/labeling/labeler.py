@@ -44,7 +44,7 @@ from vststream.kinematics.tree import Skeleton
 from vststream.labeling.assign import CHI2_3_999, assign
 from vststream.labeling.boot import BootConfig, SolverLike, boot, free_root
 from vststream.labeling.predict import Predictor, prediction_sigma
-from vststream.labeling.reacquire import cluster_match, rigid_groups, search_segment
+from vststream.labeling.reacquire import cluster_match, mirrored, rigid_groups, search_segment
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -203,6 +203,7 @@ class Labeler:
             "free_flips": 0,
             "rigid_drops": 0,
             "audit_relabels": 0,
+            "lone_labels_taken": 0,
         }
         self._frame_index = 0
         self._last_frame: int | None = None
@@ -662,35 +663,79 @@ class Labeler:
         # is found a few ms later, at a fraction of the cost of a search every frame
         stagger = (self._frame_index + np.arange(len(t.groups))) % max(cfg.long_lost_every, 1) == 0
         lost &= (gmin < cfg.long_lost_frames) | stagger
-        audit = (
-            (n_lab > 0) & (n_lab < size) & (size >= 2)
-            & ((self._frame_index + np.arange(len(t.groups))) % max(cfg.audit_frames, 1) == 0)
-        )
-        sel = np.flatnonzero(lost | audit)
-        if sel.size == 0:
+        due = (self._frame_index + np.arange(len(t.groups))) % max(cfg.audit_frames, 1) == 0
+        audit = (n_lab > 0) & (n_lab < size) & (size >= 2) & due
+        # three or more labels with every distance right can still be a mirror image of the group
+        # (two wrist markers swapped): such a group is audited too, with the same stagger
+        check_mirror = due & (n_lab >= 3) & ~lost
+        if not (lost | audit | check_mirror).any():
             return
         seg_R = np.asarray(fit.seg2world_R, dtype=np.float64)
         seg_t = np.asarray(fit.seg2world_t, dtype=np.float64)
         model = np.asarray(fit.model_markers, dtype=np.float64)
+
+        def centre_of(s: int) -> FloatArray:
+            p = int(skel.parent[s])
+            c: FloatArray = skel.pre_t[s].copy() if p < 0 else seg_t[p] + seg_R[p] @ skel.pre_t[s]
+            return c
+
+        flip = np.zeros(len(t.groups), dtype=bool)
+        for g in np.flatnonzero(check_mirror):
+            s, sm = t.groups[int(g)]
+            ok = lab[sm] >= 0
+            c = centre_of(s)
+            flip[g] = mirrored(model[sm][ok] - c, points[lab[sm][ok]] - c)
+        sel = np.flatnonzero(lost | audit | flip)
         for g in sel:
             s, sm = t.groups[int(g)]
             had = lab[sm].copy()
             avail = ~taken
             avail[had[had >= 0]] = True  # this group's current picks compete in the search
-            p = int(skel.parent[s])
-            centre = skel.pre_t[s].copy() if p < 0 else seg_t[p] + seg_R[p] @ skel.pre_t[s]
+            # points held by the lone label of another group compete too: nothing rigid
+            # vouches for such a label (a heel booted on the ankle's point fits its chain to a few mm
+            # and is never rejected), and while it holds the point the group it belongs to can never
+            # be found (the search needs two markers). A rigid labeling of this group takes it.
+            lone = self._lone_labels(t, lab, exclude=int(g))
+            avail[lab[lone]] = True
+            centre = centre_of(s)
             found = search_segment(centre, model[sm], points, avail, tol_mm=cfg.rigid_tol_mm,
                                    single_max_mm=cfg.single_search_mm)
             if found is None:
                 continue
-            if not lost[g] and int((found >= 0).sum()) <= int(n_lab[g]):
+            n_found = int((found >= 0).sum())
+            if flip[g]:
+                if n_found < int(n_lab[g]):
+                    continue  # a mirrored labeling is replaced by a proper one with as many markers
+            elif not lost[g] and n_found <= int(n_lab[g]):
                 continue  # an audit keeps the current labels unless the search explains more markers
+            robbed = lone[np.isin(lab[lone], found[found >= 0])]
+            if robbed.size and n_found < min(3, sm.size):
+                # only a rigid labeling of the whole group or of three of its markers (two alone
+                # match many pairs of points) outranks another group's lone label
+                continue
             if not lost[g] and not np.array_equal(found[had >= 0], had[had >= 0]):
                 self.stats["audit_relabels"] += 1
+            if robbed.size:
+                # the robbed marker is treated as long unseen: it comes back through the re-acquisition
+                # paths (rigid, unambiguous), never through the wide round-1 gate onto the same point
+                lab[robbed] = -1
+                t.miss[robbed] = np.maximum(t.miss[robbed], cfg.reacq_after_frames)
+                self.stats["lone_labels_taken"] += int(robbed.size)
             taken[had[had >= 0]] = False
             lab[sm] = found
             taken[found[found >= 0]] = True
             self.stats["segment_searches_found"] += 1
+
+    def _lone_labels(self, t: _Track, lab: IntArray, *, exclude: int) -> IntArray:
+        """Markers that are the only labeled one of their rigid group (group ``exclude`` left out):
+        labels no rigid distance confirms (a one-marker group's label never has one)."""
+        n_lab = (t.group_mask & (lab >= 0)[None, :]).sum(axis=1)
+        one = n_lab == 1
+        one[exclude] = False
+        if not one.any():
+            return np.zeros(0, dtype=np.int64)
+        mk = t.group_mask[one].any(axis=0) & (lab >= 0)
+        return np.flatnonzero(mk).astype(np.int64)
 
     def _rigid_consistency(self, t: _Track, lab: IntArray, points: FloatArray) -> None:
         if t.pair_a.size == 0:

@@ -93,6 +93,8 @@ def search_segment(
         dp = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=2)
         if float(np.abs(dp - dm[np.ix_(sel, sel)]).max()) > tol_mm:
             continue
+        if len(sel) >= 3 and mirrored(rel_m[sel], rel_p[used]):
+            continue  # the right distances but a mirror image (two wrist markers swapped)
         found.append((len(sel), float(np.sum(np.linalg.norm(p - model[sel], axis=1))), combo))
     if not found:
         return None
@@ -104,6 +106,25 @@ def search_segment(
         return None
     best_lab = best_set[0][2]
     return np.array([idx[c] if c >= 0 else -1 for c in best_lab], dtype=np.int64)
+
+
+#: A marker triple spans a volume (about the joint centre) when its determinant exceeds this
+#: fraction of the product of its radii; flatter triples do not tell a turn from a mirror image.
+CHIRAL_MIN = 0.05
+
+
+def mirrored(rel_m: FloatArray, rel_p: FloatArray) -> bool:
+    """Whether points (K, 3) relative to the joint centre are a mirror image of the model's (K, 3):
+    pairwise distances and radii cannot tell, the handedness of the widest triple can."""
+    best = 0.0
+    sign = 0.0
+    for a, b, c in itertools.combinations(range(rel_m.shape[0]), 3):
+        det_m = float(np.linalg.det(rel_m[[a, b, c]]))
+        scale = float(np.prod(np.linalg.norm(rel_m[[a, b, c]], axis=1)))
+        if scale > 0 and abs(det_m) / scale > max(best, CHIRAL_MIN):
+            best = abs(det_m) / scale
+            sign = det_m * float(np.linalg.det(rel_p[[a, b, c]]))
+    return sign < 0
 
 
 def rigid_groups(skel: Skeleton) -> list[tuple[int, IntArray]]:

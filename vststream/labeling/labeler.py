@@ -167,6 +167,10 @@ class _Track:
     pair_a: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # marker pairs on one rigid body
     pair_b: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     pair_d: FloatArray = field(default_factory=lambda: np.zeros(0))  # their model distance (mm)
+    #: (S,) segments whose pose was fitted to a label found wrong (a robbed lone label): the
+    #: prediction returns them to the reference pose rather than holding the wrong one
+    pose_doubt: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    q_zero: FloatArray = field(default_factory=lambda: np.zeros(0))  # (D,) the reference joint state
 
 
 def _base_sigma(skel: Skeleton, floor: float) -> FloatArray:
@@ -254,6 +258,8 @@ class Labeler:
             miss=np.full(m, 10**6, dtype=np.int64),
             resid_ms=np.full(m, self.config.sigma_tight_mm**2),
             seg_lost=np.zeros(skel.n_segments, dtype=bool),
+            pose_doubt=np.zeros(skel.n_segments, dtype=bool),
+            q_zero=np.asarray(skel.zero_state(), dtype=np.float64).reshape(-1),
             seg_mask=seg_mask,
             has_markers=seg_mask.any(axis=1),
             groups=groups,
@@ -720,6 +726,7 @@ class Labeler:
                 # paths (rigid, unambiguous), never through the wide round-1 gate onto the same point
                 lab[robbed] = -1
                 t.miss[robbed] = np.maximum(t.miss[robbed], cfg.reacq_after_frames)
+                t.pose_doubt[skel.marker_segment[robbed]] = True
                 self.stats["lone_labels_taken"] += int(robbed.size)
             taken[had[had >= 0]] = False
             lab[sm] = found
@@ -790,6 +797,17 @@ class Labeler:
         if np.isfinite(q).all() and np.isfinite(x).all():
             # segments with no labeled marker of their own: no measured velocity (held, not extrapolated)
             frozen_seg = t.has_markers & ~seen
+            doubt = t.pose_doubt & ~seen
+            if doubt.any():
+                # a segment fitted to a wrong label (a finger on a wrist marker's point) holds a pose
+                # far from its markers; the reference pose is the better guess for its re-acquisition
+                from vststream.kinematics.forward import forward
+
+                dofs = doubt[t.dof_segment]
+                q = q.copy()
+                q[dofs] = t.q_zero[dofs]
+                x = np.asarray(forward(t.skel, q).markers[0], dtype=np.float64)
+            t.pose_doubt[:] = False
             t.predictor.update(q, x, gap=gap, frozen_dofs=frozen_seg[t.dof_segment],
                                frozen_markers=frozen_seg[t.skel.marker_segment])
             t.fit = fit
@@ -866,6 +884,7 @@ class Labeler:
         lm = lab >= 0
         t.miss[:] = np.where(lm, 0, 10**6)
         t.seg_lost[:] = False
+        t.pose_doubt[:] = False
         t.predictor.reset(np.asarray(fit.q, dtype=np.float64), np.asarray(fit.model_markers, dtype=np.float64))
         rms = float(fit.rms_mm)
         t.rms_ema = min(rms, 20.0) if np.isfinite(rms) else 0.0

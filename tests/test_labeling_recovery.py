@@ -1,0 +1,85 @@
+"""Issue 4 "zero unrecovered losses": a clean cloud (every marker visible, no ghosts) is fully
+labeled once the boot window is over, whatever the boot got wrong.
+
+Regression: ``emit.py --record take.vstm --occlusion 0 --ghosts 0 --fast`` (seed 1) booted with
+LHEE on LANK's point; the heel fitted its chain to ~1 mm and was never rejected, and the shank
+group (LTIB, LANK) could never be found again because its search needs two markers and LANK's
+point was held. LTIB, LANK, LTOE stayed unlabeled for the whole take. The same happened to the
+wrists (a finger marker on a wrist marker's point, two wrist markers swapped) on other seeds.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.test_sources_contract import emit
+from vststream.frames import MarkerFrame
+from vststream.kinematics import compile as compile_model
+from vststream.kinematics.tree import Skeleton
+from vststream.labeling.processor import FrameProcessor
+from vststream.labeling.score import wanted_points
+from vststream.sim import SimConfig, Simulator
+from vststream.template import load_demo
+from vststream.wire import recording, vstm
+
+RATE_HZ = 240.0
+#: the boot window (0.5 s): after it every visible marker is labeled, and labeled right
+SETTLE_FRAMES = 120
+
+
+@pytest.fixture(scope="module")
+def demo() -> Skeleton:
+    return compile_model(load_demo())
+
+
+def _bad_frames(skel: Skeleton, labels: list[np.ndarray], sim: Simulator) -> dict[str, int]:
+    """Frames (after the boot window) in which each marker was unlabeled or labeled wrong."""
+    names = list(skel.marker_names)
+    bad: dict[str, int] = {}
+    for i, lab in enumerate(labels):
+        if i < SETTLE_FRAMES:
+            continue
+        f = sim.frame(i)
+        want = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)
+        for m in np.flatnonzero(lab != want):
+            bad[names[int(m)]] = bad.get(names[int(m)], 0) + 1
+    return bad
+
+
+def test_clean_recorded_walk_seed_1_is_fully_labeled_after_the_boot(tmp_path: Path, demo: Skeleton) -> None:
+    """The QA recording itself (emit.py's defaults, seed 1), read back and run through FrameProcessor."""
+    take = tmp_path / "w2.vstm"
+    argv = ["--record", str(take), "--frames", "480", "--occlusion", "0", "--ghosts", "0", "--fast"]
+    assert emit.main(argv) == 0
+    cfg = emit.sim_config(emit.build_parser().parse_args(argv))
+    assert cfg.seed == 1 and cfg.occlusion == 0 and cfg.ghosts == 0
+    sim = Simulator(demo, cfg)
+    proc = FrameProcessor([("Demo", demo)], rate_hz=RATE_HZ)
+    labels: list[np.ndarray] = []
+    for msg in recording.iter_recording(take):
+        d = vstm.decode(msg)
+        assert isinstance(d, vstm.Decoded)
+        f = sim.frame(len(labels))
+        assert d.frame == f.frame and d.points.shape == f.points.shape  # the recording is the simulator's walk
+        proc.process(MarkerFrame(points=d.points, frame=d.frame, t_capture_us=d.t_capture_us))
+        labels.append(proc.last_labels[0].copy())
+    assert len(labels) == 480
+    assert _bad_frames(demo, labels, sim) == {}
+    assert proc.stats["errors"] == 0
+
+
+@pytest.mark.parametrize("seed", [2, 3, 4, 5, 6, 7, 8, 9, 11])
+def test_clean_walk_is_fully_labeled_after_the_boot_for_other_seeds(demo: Skeleton, seed: int) -> None:
+    cfg = SimConfig(scenario="walk", rate_hz=RATE_HZ, noise_mm=1.0, occlusion=0.0, ghosts=0, seed=seed)
+    sim = Simulator(demo, cfg)
+    proc = FrameProcessor([("Demo", demo)], rate_hz=RATE_HZ)
+    labels: list[np.ndarray] = []
+    for i in range(360):
+        f = sim.frame(i)
+        assert f.n_ghosts == 0 and bool(f.subjects[0].visible.all())  # a clean cloud
+        proc.process(f.to_marker_frame())
+        labels.append(proc.last_labels[0].copy())
+    assert _bad_frames(demo, labels, sim) == {}

@@ -21,7 +21,12 @@ by at most one subject):
    whose markers have all been unseen for ``reacq_after_frames`` is searched about its joint
    centre (``reacquire.search_segment``), partly labeled groups are audited the same way every
    ``audit_frames`` (staggered), and labels that break their rigid body's distances are dropped
-   (``_rigid_consistency``: catches swaps). When round 2 changes nothing, the first fit stands.
+   (``_rigid_consistency``: catches swaps). A fully labeled group that is a mirror image of its
+   model (distances right, handedness wrong: two wrist markers swapped) is audited too. The search
+   may take a point held by the *lone* label of another group (nothing rigid confirms it: a heel
+   booted on the ankle's point fits its chain to ~1 mm and would otherwise hold the point forever)
+   when it labels the whole group or three of its markers rigidly; the robbed segment is then
+   predicted from the reference pose. When round 2 changes nothing, the first fit stands.
 6. **Re-initialisation**: a subject with too few labeled markers for ``reinit_after_s`` goes
    back to booting (``boot.py``) from the free points, with its last pose as an extra hypothesis.
 

@@ -104,6 +104,8 @@ class FrameProcessor:
         ``reinits`` (a tracked subject lost, booted again); ``lost_events`` (a segment dropped because
         its residuals blew up); ``reacquisitions`` (a segment unseen for a while labeled again);
         ``segment_searches_found`` (lost groups found by the joint-centre search); ``audit_relabels``;
+        ``lone_labels_taken`` (a group's only label, which nothing rigid confirmed, taken back by a
+        rigid labeling of another group: a heel booted on the ankle's point);
         ``rigid_drops`` (labels breaking their rigid body's distances); ``rejected`` (labels dropped on
         residual); ``wrong_ids`` / ``wrong_ids_caught`` (ids that failed the gate and were relabeled);
         ``absurd_points``; ``errors`` (frames whose labeling failed internally, published at quality 0);

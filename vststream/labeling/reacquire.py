@@ -6,7 +6,9 @@ much better known. Turning about that centre keeps each marker's distance to it,
 only be marker m if ``| |p − c| − r_m | < tol`` (a spherical shell). Among the shell candidates,
 the labeling kept is the one with the most markers whose pairwise distances match the model's
 (rigid consistency), ties broken by the distance to the predicted positions; a tie between two
-different labelings is ambiguous and nothing is taken. A single-marker segment is taken only
+different labelings is ambiguous and nothing is taken. Distances cannot tell a labeling from its
+mirror image (two wrist markers swapped): a labeling of three or more markers whose handedness about
+the joint centre differs from the model's (``mirrored``) is refused. A single-marker segment is taken only
 when exactly one candidate lies in its shell and on the predicted side of the joint.
 
 Free-jointed (root) segments are not searched here: losing one means re-initialising the subject.

@@ -58,6 +58,18 @@ def joint_motion(skel: Skeleton, s: int, qs: FloatArray) -> tuple[FloatArray, Fl
     return r, t
 
 
+def seg2parent(skel: Skeleton, seg_R: FloatArray, seg_t: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """World segment poses (S, 3, 3), (S, 3) -> poses relative to the parent (roots: world)."""
+    rel_R = seg_R.copy()
+    rel_t = seg_t.copy()
+    for s in range(skel.n_segments):
+        p = int(skel.parent[s])
+        if p >= 0:
+            rel_R[s] = seg_R[p].T @ seg_R[s]
+            rel_t[s] = seg_R[p].T @ (seg_t[s] - seg_t[p])
+    return rel_R, rel_t
+
+
 def forward(skel: Skeleton, q: npt.ArrayLike) -> Poses:
     """World poses of every segment and marker. q: (D,) or (B, D); the result has a batch axis."""
     qa = np.asarray(q, dtype=np.float64)

@@ -7,7 +7,7 @@ This is what the daemon (and ``vststream process``) calls once per capture frame
 
 It runs the labeler (``labeler.py``: prediction, two gated assignment rounds around the fit,
 loss detection, re-acquisition, re-initialisation, boot) with the project's solver
-(``vststream.solving.Solver``; a small numpy fit stands in when that package is not available)
+(``vststream.solving.Solver``)
 and packs the result into ``PoseFrame``/``SubjectPose`` records. ``latency_us`` gains ``label``
 and ``solve`` (µs, ``time.perf_counter_ns``). It never raises for any frame content: an internal
 failure is counted (``stats["errors"]``) and the frame is published with the last poses at
@@ -16,7 +16,6 @@ quality 0.
 
 from __future__ import annotations
 
-import importlib
 import logging
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -25,11 +24,11 @@ import numpy as np
 import numpy.typing as npt
 
 from vststream.frames import NO_ID, MarkerFrame, PoseFrame, SubjectPose
-from vststream.kinematics.forward import forward
+from vststream.kinematics.forward import forward, seg2parent
 from vststream.kinematics.tree import Skeleton
 from vststream.labeling.boot import SolverLike
-from vststream.labeling.fallback_fit import FallbackSolver, seg2parent
 from vststream.labeling.labeler import Labeler, LabelerConfig, LabelResult
+from vststream.solving import Solver
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -43,13 +42,8 @@ MAX_ID = 0xFFFF
 
 
 def default_solver_factory(skel: Skeleton) -> SolverLike:
-    """The project's solver when it is importable, the numpy fallback otherwise."""
-    try:
-        mod = importlib.import_module("vststream.solving")
-        solver_cls = mod.Solver
-    except (ImportError, AttributeError):
-        return FallbackSolver(skel)
-    solver: SolverLike = solver_cls(skel)
+    """The project's solver (``vststream.solving.Solver``)."""
+    solver: SolverLike = Solver(skel)
     return solver
 
 

@@ -48,6 +48,7 @@ import numpy.typing as npt
 from vststream.kinematics.tree import Skeleton
 from vststream.labeling.assign import CHI2_3_999, assign
 from vststream.labeling.boot import BootConfig, SolverLike, boot, free_root
+from vststream.labeling.kernels import nb_rigid_consistency, nb_round2_sigma, nb_tight_sigma, nb_update_state
 from vststream.labeling.predict import Predictor, prediction_sigma
 from vststream.labeling.reacquire import cluster_match, mirrored, rigid_groups, search_segment
 
@@ -166,6 +167,8 @@ class _Track:
     groups: list[tuple[int, IntArray]] = field(default_factory=list)  # rigid marker groups (reacquire.py)
     dof_segment: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (D,) owning segment
     group_mask: BoolArray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))  # (G, M)
+    group_start: IntArray = field(default_factory=lambda: np.zeros(1, dtype=np.int64))  # (G+1,) into group_members
+    group_members: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # markers of every group
     rms_ema: float = 0.0  # running fit RMS of the subject (mm)
     free_children: list[tuple[int, IntArray]] = field(default_factory=list)  # Free non-root segments, >= 3 markers
     free_rel0_R: list[FloatArray] = field(default_factory=list)  # their neutral child-to-parent rotations
@@ -269,6 +272,8 @@ class Labeler:
             has_markers=seg_mask.any(axis=1),
             groups=groups,
             group_mask=group_mask,
+            group_start=np.cumsum([0] + [gm.size for _, gm in groups]).astype(np.int64),
+            group_members=np.concatenate([gm for _, gm in groups] + [np.zeros(0, dtype=np.int64)]).astype(np.int64),
             dof_segment=np.repeat(np.arange(skel.n_segments), skel.dof_count).astype(np.int64),
         )
 
@@ -534,24 +539,14 @@ class Labeler:
     # -- helpers --------------------------------------------------------------------------
     def _tight_sigma(self, t: _Track, m: IntArray) -> FloatArray:
         cfg = self.config
-        # floor: the subject's own fit RMS (a model that fits its data to 8 mm needs wider gates than
-        # the simulator's 1 mm, for every marker, including those never labeled yet)
-        floor = np.maximum(np.maximum(cfg.sigma_tight_mm, t.base_sigma[m]), cfg.subject_rms_factor * t.rms_ema)
-        s: FloatArray = np.maximum(floor, cfg.resid_factor * np.sqrt(t.resid_ms[m]))
-        return np.minimum(s, np.maximum(4.0 * cfg.sigma_tight_mm + t.base_sigma[m], floor))
+        return nb_tight_sigma(np.ascontiguousarray(m, dtype=np.int64), t.base_sigma, t.resid_ms, float(t.rms_ema),
+                              cfg.sigma_tight_mm, cfg.subject_rms_factor, cfg.resid_factor)
 
     def _round2_sigma(self, t: _Track, m: IntArray) -> FloatArray:
         cfg = self.config
-        base = self._tight_sigma(t, m)
-        # widen only where the marker's segment was not measured last frame (its pose is a guess);
-        # a segment that is measured predicts its returning markers as well as the others
-        seg_measured = np.bincount(t.skel.marker_segment[t.miss == 0], minlength=t.skel.n_segments) > 0
-        grow = ~seg_measured[t.skel.marker_segment[m]]
-        extra = np.where(
-            grow, np.minimum(cfg.reacq_growth_mm * np.minimum(t.miss[m], 10**4).astype(np.float64), cfg.reacq_cap_mm), 0.0
-        )
-        out: FloatArray = np.sqrt(base * base + extra * extra)
-        return out
+        return nb_round2_sigma(np.ascontiguousarray(m, dtype=np.int64), t.skel.marker_segment, t.skel.n_segments,
+                               t.miss, t.base_sigma, t.resid_ms, float(t.rms_ema), cfg.sigma_tight_mm,
+                               cfg.subject_rms_factor, cfg.resid_factor, cfg.reacq_growth_mm, cfg.reacq_cap_mm)
 
     def _rigid_check(self, t: _Track, lab: IntArray, points: FloatArray, new: IntArray, pred: FloatArray) -> None:
         """Drop re-acquired labels that break their segment's rigid distances; a re-acquired
@@ -752,26 +747,8 @@ class Labeler:
     def _rigid_consistency(self, t: _Track, lab: IntArray, points: FloatArray) -> None:
         if t.pair_a.size == 0:
             return
-        cfg = self.config
-        a = lab[t.pair_a]
-        b = lab[t.pair_b]
-        ok = (a >= 0) & (b >= 0)
-        if not ok.any():
-            return
-        err = np.zeros(t.pair_a.size)
-        err[ok] = np.abs(np.linalg.norm(points[a[ok]] - points[b[ok]], axis=1) - t.pair_d[ok])
-        tol = np.maximum(cfg.rigid_tol_mm, 3.0 * np.sqrt(np.maximum(t.resid_ms[t.pair_a], t.resid_ms[t.pair_b])))
-        bad = ok & (err > tol)
-        while bad.any():
-            # drop the marker in the most broken pairs (ties: the larger total error)
-            m = t.skel.n_markers
-            cnt = np.bincount(t.pair_a[bad], minlength=m) + np.bincount(t.pair_b[bad], minlength=m)
-            tot = np.bincount(t.pair_a[bad], weights=err[bad], minlength=m) + np.bincount(
-                t.pair_b[bad], weights=err[bad], minlength=m)
-            worst = int(np.lexsort((tot, cnt))[-1])
-            lab[worst] = -1
-            self.stats["rigid_drops"] += 1
-            bad &= (t.pair_a != worst) & (t.pair_b != worst)
+        self.stats["rigid_drops"] += int(nb_rigid_consistency(lab, points, t.pair_a, t.pair_b, t.pair_d, t.resid_ms,
+                                                              self.config.rigid_tol_mm))
 
     def _fit_labels(self, t: _Track, lab: IntArray, points: FloatArray, q0: FloatArray, iterations: int) -> Any:
         obs = np.full((t.skel.n_markers, 3), np.nan)
@@ -780,29 +757,26 @@ class Labeler:
         return t.solver.fit(obs, q0, iterations=iterations)
 
     def _update_state(self, t: _Track, lab: IntArray, fit: Any, gap: int) -> None:
-        lm = lab >= 0
-        # re-acquisition of lost segments (unseen for reacq_after_frames, or dropped on residuals)
-        seen = np.bincount(t.skel.marker_segment[lm], minlength=t.skel.n_segments) > 0
-        back = t.seg_lost & seen
-        if back.any():
-            self.stats["reacquisitions"] += int(back.sum())
-            t.seg_lost &= ~back
-        min_miss = np.where(t.seg_mask, t.miss[None, :], 10**9).min(axis=1)
-        t.seg_lost |= t.has_markers & ~seen & (min_miss + gap >= self.config.reacq_after_frames)
+        # one kernel (labeling/kernels.py): re-acquisition of lost segments (unseen for
+        # reacq_after_frames, or dropped on residuals), residual statistics, miss counters, and the
+        # segments with no labeled marker of their own (no measured velocity: held, not extrapolated)
         res = np.asarray(fit.residuals, dtype=np.float64)
-        upd = lm & np.isfinite(res)
-        if upd.any():
-            rms = float(np.sqrt(np.mean(np.minimum(res[upd] ** 2, 900.0))))
+        frozen_dofs = np.empty(t.skel.n_dof, dtype=np.bool_)
+        frozen_markers = np.empty(t.skel.n_markers, dtype=np.bool_)
+        n_back, rms = nb_update_state(
+            lab, t.skel.marker_segment, t.dof_segment, t.has_markers, res, int(gap), self.config.reacq_after_frames,
+            t.seg_lost, t.miss, t.resid_ms, frozen_dofs, frozen_markers,
+        )
+        if n_back:
+            self.stats["reacquisitions"] += int(n_back)
+        if rms == rms:  # not NaN: some labeled marker had a residual
             t.rms_ema = rms if t.rms_ema == 0.0 else 0.95 * t.rms_ema + 0.05 * rms
-        t.resid_ms[upd] = 0.95 * t.resid_ms[upd] + 0.05 * np.minimum(res[upd] ** 2, 400.0)
-        t.miss[lm] = 0
-        t.miss[~lm] += gap
         q = np.asarray(fit.q, dtype=np.float64)
         x = np.asarray(fit.model_markers, dtype=np.float64)
         if np.isfinite(q).all() and np.isfinite(x).all():
-            # segments with no labeled marker of their own: no measured velocity (held, not extrapolated)
-            frozen_seg = t.has_markers & ~seen
-            doubt = t.pose_doubt & ~seen
+            doubt = t.pose_doubt.copy()
+            if doubt.any():
+                doubt &= ~(np.bincount(t.skel.marker_segment[lab >= 0], minlength=t.skel.n_segments) > 0)
             if doubt.any():
                 # a segment fitted to a wrong label (a finger on a wrist marker's point) holds a pose
                 # far from its markers; the reference pose is the better guess for its re-acquisition
@@ -813,8 +787,7 @@ class Labeler:
                 q[dofs] = t.q_zero[dofs]
                 x = np.asarray(forward(t.skel, q).markers[0], dtype=np.float64)
             t.pose_doubt[:] = False
-            t.predictor.update(q, x, gap=gap, frozen_dofs=frozen_seg[t.dof_segment],
-                               frozen_markers=frozen_seg[t.skel.marker_segment])
+            t.predictor.update(q, x, gap=gap, frozen_dofs=frozen_dofs, frozen_markers=frozen_markers)
             t.fit = fit
 
     def _try_boot(

@@ -27,6 +27,7 @@ warning; ``kinematics.compile`` refuses it with "no segments".
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from collections.abc import Iterator
@@ -223,18 +224,7 @@ class _Parser:
         self._stale_values(params, values)
         model = self._prefer_symbolic(model, values)
         self._check_resolves(model, values)
-        return TemplateModel(
-            name=model.name,
-            path=model.path,
-            layout=model.layout,
-            model=model.model,
-            version=model.version,
-            parameters=model.parameters,
-            segments=model.segments,
-            markers=model.markers,
-            sticks=model.sticks,
-            warnings=tuple(self.warnings),
-        )
+        return dataclasses.replace(model, warnings=tuple(self.warnings))
 
     def _refuse_entities(self, root: etree._Element) -> None:
         docinfo = root.getroottree().docinfo
@@ -631,17 +621,7 @@ class _Parser:
                         f"{_fmt(a)} from the parameters; the stored value is used"
                     )
             marks.append(m)
-        return TemplateModel(
-            name=model.name,
-            path=model.path,
-            layout=model.layout,
-            model=model.model,
-            version=model.version,
-            parameters=model.parameters,
-            segments=tuple(segs),
-            markers=tuple(marks),
-            sticks=model.sticks,
-        )
+        return dataclasses.replace(model, segments=tuple(segs), markers=tuple(marks))
 
     def _eval(self, model: TemplateModel, vec: Vec, what: str, line: int | None, values: dict[str, float]) -> tuple[float, ...]:
         return model.resolve(vec, values, what=what, line=line)

@@ -13,12 +13,14 @@ A source that ends (a file replay without loop) stops the iteration.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from types import TracebackType
-from typing import ClassVar, Self
+from typing import ClassVar, Self, TypeVar
 from urllib.parse import parse_qs, urlsplit
 
 from vststream.errors import SourceError
@@ -130,6 +132,50 @@ class RateLimitedLog:
             self._suppressed = 0
         else:
             self._suppressed += 1
+
+
+T = TypeVar("T")
+
+#: First wait before a reopen attempt (doubling after each failure up to the source's cap).
+BACKOFF_FIRST_S = 0.05
+
+
+class ReopenBackoff:
+    """The one reconnect loop of the sources: capped exponential backoff between attempts.
+
+    ``delay_s`` is the wait before the latest attempt and ``attempts`` how many were made since the
+    transport was lost (both shown by the sources as ``backoff_s`` / ``reopen_attempts``).
+    """
+
+    def __init__(self, max_s: float, first_s: float = BACKOFF_FIRST_S) -> None:
+        self.max_s = max_s
+        self.first_s = first_s
+        self.delay_s = 0.0
+        self.attempts = 0
+
+    async def retry(
+        self,
+        connect: Callable[[], Awaitable[T]],
+        *,
+        closed: Callable[[], bool],
+        on_failure: Callable[[Exception], None],
+    ) -> tuple[bool, T | None]:
+        """Wait, try ``connect``, double the wait (up to ``max_s``) after each failure.
+
+        Returns (True, what connect returned), or (False, None) once ``closed()`` says to stop.
+        """
+        delay = self.first_s
+        self.attempts = 0
+        while not closed():
+            self.delay_s = delay
+            await asyncio.sleep(delay)
+            self.attempts += 1
+            try:
+                return True, await connect()
+            except Exception as err:  # the transport is still gone: report (rate-limited) and wait longer
+                on_failure(err)
+                delay = min(delay * 2, self.max_s)
+        return False, None
 
 
 class Source(ABC):

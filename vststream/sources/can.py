@@ -40,15 +40,21 @@ from typing import Any, ClassVar
 from vststream.errors import MissingExtraError, SourceError
 from vststream.frames import MarkerFrame, now_us
 from vststream.sources._bounded import DEFAULT_QUEUE_FRAMES, FrameChannel
-from vststream.sources.base import RateLimitedLog, Source, SourceInfo, SourceUrl
+from vststream.sources.base import (
+    BACKOFF_FIRST_S,
+    RateLimitedLog,
+    ReopenBackoff,
+    Source,
+    SourceInfo,
+    SourceUrl,
+)
 from vststream.wire.can_frames import CanAssembled, CanFrameAssembler
 
 log = logging.getLogger(__name__)
 
 _RESERVED = {"queue", "backoff_max", "wait"}
 
-#: First wait before a reopen attempt (doubling after each failure up to ``backoff_max``).
-BACKOFF_FIRST_S = 0.05
+#: Longest wait between reopen attempts (s), unless the URL sets ``backoff_max``.
 DEFAULT_BACKOFF_MAX_S = 2.0
 #: How long (s) python-can's reader thread waits for one message before looking at its stop flag.
 READER_TIMEOUT_S = 0.05
@@ -158,8 +164,17 @@ class CanSource(Source):
         #: The device the channel resolved to at the last open (a path channel such as slcan's).
         self.opened_path: str | None = None
         #: Reopen attempts since the last loss, and the wait before the latest one (s, capped).
-        self.reopen_attempts = 0
-        self.backoff_s = 0.0
+        self._backoff = ReopenBackoff(self.backoff_max_s, BACKOFF_FIRST_S)
+
+    @property
+    def backoff_s(self) -> float:
+        """The wait before the latest reopen attempt (s)."""
+        return self._backoff.delay_s
+
+    @property
+    def reopen_attempts(self) -> int:
+        """Reopen attempts since the transport was lost."""
+        return self._backoff.attempts
 
     @property
     def info(self) -> SourceInfo:
@@ -313,32 +328,26 @@ class CanSource(Source):
                     _reason(reason),
                     self.backoff_max_s,
                 )
-            delay = BACKOFF_FIRST_S
-            self.reopen_attempts = 0
-            while not self._closed:
-                self.backoff_s = delay
-                await asyncio.sleep(delay)
-                self.reopen_attempts += 1
-                try:
-                    await self._connect()
-                except Exception as err:
-                    self._reopen_warn.warning(
-                        "CAN bus %s/%s still unavailable: %s", self.interface, self.channel, _reason(err)
-                    )
-                    delay = min(delay * 2, self.backoff_max_s)
-                    continue
-                if self._ever_connected:
-                    self.counters.reconnects += 1
-                    log.warning(
-                        "CAN bus %s/%s is back (%s)",
-                        self.interface,
-                        self.channel,
-                        self.opened_path or "reopened",
-                    )
-                else:
-                    log.info("CAN bus %s/%s appeared", self.interface, self.channel)
-                self._ever_connected = True
-                break
+            ok, _ = await self._backoff.retry(
+                self._connect,
+                closed=lambda: self._closed,
+                on_failure=lambda err: self._reopen_warn.warning(
+                    "CAN bus %s/%s still unavailable: %s", self.interface, self.channel, _reason(err)
+                ),
+            )
+            if not ok:
+                return
+            if self._ever_connected:
+                self.counters.reconnects += 1
+                log.warning(
+                    "CAN bus %s/%s is back (%s)",
+                    self.interface,
+                    self.channel,
+                    self.opened_path or "reopened",
+                )
+            else:
+                log.info("CAN bus %s/%s appeared", self.interface, self.channel)
+            self._ever_connected = True
 
     # -- frames -------------------------------------------------------------------------------------
 

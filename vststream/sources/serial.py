@@ -22,15 +22,21 @@ from typing import Any, ClassVar
 from vststream.errors import MissingExtraError, SourceError
 from vststream.frames import MarkerFrame, now_us
 from vststream.sources._bounded import DEFAULT_QUEUE_FRAMES, FrameChannel
-from vststream.sources.base import RateLimitedLog, Source, SourceInfo, SourceUrl
+from vststream.sources.base import (
+    BACKOFF_FIRST_S,
+    RateLimitedLog,
+    ReopenBackoff,
+    Source,
+    SourceInfo,
+    SourceUrl,
+)
 from vststream.wire import vstm
 from vststream.wire.serial_stream import SerialFrameDecoder
 
 log = logging.getLogger(__name__)
 
 DEFAULT_BAUD = 921_600
-#: First and largest wait between two reopen attempts (doubling in between).
-BACKOFF_FIRST_S = 0.05
+#: Longest wait between reopen attempts (s), unless the URL sets ``backoff_max``.
 DEFAULT_BACKOFF_MAX_S = 2.0
 
 
@@ -71,8 +77,17 @@ class SerialSource(Source):
         self.connected = False
         self.opened_path: str | None = None
         #: Reopen attempts since the last loss, and the wait before the latest one (s, capped).
-        self.reopen_attempts = 0
-        self.backoff_s = 0.0
+        self._backoff = ReopenBackoff(self.backoff_max_s, BACKOFF_FIRST_S)
+
+    @property
+    def backoff_s(self) -> float:
+        """The wait before the latest reopen attempt (s)."""
+        return self._backoff.delay_s
+
+    @property
+    def reopen_attempts(self) -> int:
+        """Reopen attempts since the transport was lost."""
+        return self._backoff.attempts
 
     @property
     def info(self) -> SourceInfo:
@@ -134,28 +149,22 @@ class SerialSource(Source):
                     exc or "closed",
                     self.backoff_max_s,
                 )
-            delay = BACKOFF_FIRST_S
-            self.reopen_attempts = 0
-            while not self._closed:
-                self.backoff_s = delay
-                await asyncio.sleep(delay)
-                self.reopen_attempts += 1
-                try:
-                    proto = await self._connect()
-                except Exception as err:
-                    self._warn.warning("serial device %s still unavailable: %s", self.device, err)
-                    delay = min(delay * 2, self.backoff_max_s)
-                    continue
-                if self._closed:
-                    self._close_transport()
-                    return
-                if self._ever_connected:
-                    self.counters.reconnects += 1
-                    log.warning("serial device %s is back (%s)", self.device, self.opened_path)
-                else:
-                    log.info("serial device %s appeared (%s)", self.device, self.opened_path)
-                self._ever_connected = True
-                break
+            ok, proto = await self._backoff.retry(
+                self._connect,
+                closed=lambda: self._closed,
+                on_failure=lambda err: self._warn.warning("serial device %s still unavailable: %s", self.device, err),
+            )
+            if not ok:
+                return
+            if self._closed:
+                self._close_transport()
+                return
+            if self._ever_connected:
+                self.counters.reconnects += 1
+                log.warning("serial device %s is back (%s)", self.device, self.opened_path)
+            else:
+                log.info("serial device %s appeared (%s)", self.device, self.opened_path)
+            self._ever_connected = True
 
     def _on_bytes(self, data: bytes) -> None:
         t_rx = now_us()

@@ -178,6 +178,22 @@ class ReopenBackoff:
         return False, None
 
 
+class Reopening:
+    """Mixin of the sources that reopen a lost transport through a ``ReopenBackoff``."""
+
+    _backoff: ReopenBackoff
+
+    @property
+    def backoff_s(self) -> float:
+        """The wait before the latest reopen attempt (s)."""
+        return self._backoff.delay_s
+
+    @property
+    def reopen_attempts(self) -> int:
+        """Reopen attempts since the transport was lost."""
+        return self._backoff.attempts
+
+
 class Source(ABC):
     """Base class of every marker source.
 

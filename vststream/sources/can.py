@@ -44,6 +44,7 @@ from vststream.sources.base import (
     BACKOFF_FIRST_S,
     RateLimitedLog,
     ReopenBackoff,
+    Reopening,
     Source,
     SourceInfo,
     SourceUrl,
@@ -125,7 +126,7 @@ class _Link:
         self.notifier: Any = None
 
 
-class CanSource(Source):
+class CanSource(Reopening, Source):
     URL_FORMS: ClassVar[tuple[str, ...]] = (
         "can://socketcan/can0",
         "can://slcan//dev/ttyACM0?bitrate=1000000",
@@ -165,16 +166,6 @@ class CanSource(Source):
         self.opened_path: str | None = None
         #: Reopen attempts since the last loss, and the wait before the latest one (s, capped).
         self._backoff = ReopenBackoff(self.backoff_max_s, BACKOFF_FIRST_S)
-
-    @property
-    def backoff_s(self) -> float:
-        """The wait before the latest reopen attempt (s)."""
-        return self._backoff.delay_s
-
-    @property
-    def reopen_attempts(self) -> int:
-        """Reopen attempts since the transport was lost."""
-        return self._backoff.attempts
 
     @property
     def info(self) -> SourceInfo:

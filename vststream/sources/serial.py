@@ -26,6 +26,7 @@ from vststream.sources.base import (
     BACKOFF_FIRST_S,
     RateLimitedLog,
     ReopenBackoff,
+    Reopening,
     Source,
     SourceInfo,
     SourceUrl,
@@ -53,7 +54,7 @@ class _Protocol(asyncio.Protocol):
             self.lost.set_result(exc)
 
 
-class SerialSource(Source):
+class SerialSource(Reopening, Source):
     URL_FORMS: ClassVar[tuple[str, ...]] = ("serial:///dev/ttyUSB0?baud=921600", "serial:///dev/pts/N")
     DESCRIPTION: ClassVar[str] = "VSTM v1 over a serial line, COBS + CRC-32 framing, reopens on loss"
 
@@ -78,16 +79,6 @@ class SerialSource(Source):
         self.opened_path: str | None = None
         #: Reopen attempts since the last loss, and the wait before the latest one (s, capped).
         self._backoff = ReopenBackoff(self.backoff_max_s, BACKOFF_FIRST_S)
-
-    @property
-    def backoff_s(self) -> float:
-        """The wait before the latest reopen attempt (s)."""
-        return self._backoff.delay_s
-
-    @property
-    def reopen_attempts(self) -> int:
-        """Reopen attempts since the transport was lost."""
-        return self._backoff.attempts
 
     @property
     def info(self) -> SourceInfo:

@@ -39,6 +39,7 @@ EMIT = ROOT / "simulators" / "emit.py"
 FRAME_RE = re.compile(rb'"frame":(\d+)')
 TOTAL_RE = re.compile(rb'"total":(\d+)')
 PUB_RE = re.compile(rb'"t_publish_us":(\d+)')
+CAP_RE = re.compile(rb'"t_capture_us":(\d+)')
 LAT_RE = re.compile(rb'"latency_us":(\{[^}]*\})')
 
 
@@ -115,10 +116,12 @@ class _RawClient(asyncio.Protocol):
 
 async def _client_main(args: argparse.Namespace) -> None:
     n = args.n_clients
+    # per client, per frame message: frame number, latency_us.total, publish→receive (µs)
     frames: list[list[int]] = [[] for _ in range(n)]
     totals: list[list[int]] = [[] for _ in range(n)]
     e2e: list[list[int]] = [[] for _ in range(n)]
-    stages: dict[str, list[int]] = {}
+    cap: list[list[int]] = [[] for _ in range(n)]  # publish − capture (µs): includes the socket queue
+    stages: list[tuple[int, dict[str, int]]] = []  # (frame, latency_us) of the probe client
     stall_after = args.stall_after
     probe = 1 if stall_after > 0 and n > 1 else 0  # the client whose per-stage latencies are kept
     conns: list[object] = []
@@ -130,18 +133,18 @@ async def _client_main(args: argparse.Namespace) -> None:
             if m is None or not head.startswith(b'{"type":"frame"'):
                 return
             t_rx = time.time_ns() // 1000
-            frames[i].append(int(m.group(1)))
+            fr = int(m.group(1))
+            frames[i].append(fr)
             t = TOTAL_RE.search(head)
-            if t:
-                totals[i].append(int(t.group(1)))
+            totals[i].append(int(t.group(1)) if t else -1)
             p = PUB_RE.search(head)
-            if p:
-                e2e[i].append(t_rx - int(p.group(1)))
+            e2e[i].append(t_rx - int(p.group(1)) if p else -1)
+            c = CAP_RE.search(head)
+            cap[i].append(int(p.group(1)) - int(c.group(1)) if p and c else -1)
             if i == probe:
                 lat = LAT_RE.search(head)
                 if lat:
-                    for k, v in json.loads(lat.group(1)).items():
-                        stages.setdefault(k, []).append(int(v))
+                    stages.append((fr, json.loads(lat.group(1))))
             if stall and len(frames[i]) == stall_after:
                 tr = conns[i]
                 (tr.transport if hasattr(tr, "transport") else tr).pause_reading()  # type: ignore[attr-defined]
@@ -187,7 +190,7 @@ async def _client_main(args: argparse.Namespace) -> None:
         tr.abort()  # type: ignore[attr-defined]
     for t in tasks:
         t.cancel()
-    out = {"frames": frames, "totals": totals, "e2e": e2e, "stages": stages, "cpu": time.process_time()}
+    out = {"frames": frames, "totals": totals, "e2e": e2e, "cap": cap, "stages": stages, "cpu": time.process_time()}
     sys.stdout.write("RESULT " + json.dumps(out) + "\n")
     sys.stdout.flush()
 
@@ -224,13 +227,15 @@ def _metrics(port: int) -> dict[str, float]:
     return out
 
 
-def _hist_quantile(m0: dict[str, float], m1: dict[str, float], family: str, q: float) -> float:
-    """q-quantile (upper bucket bound) of a histogram's observations between two scrapes."""
+def _hist_quantile(m0: dict[str, float], m1: dict[str, float], family: str, q: float, labels: str = "") -> float:
+    """q-quantile (upper bucket bound) of a histogram's observations between two scrapes;
+    ``labels``: the series' other labels as rendered after ``le`` (``stage="fanout"``)."""
     prefix = family + '_bucket{le="'
+    suffix = '",' + labels + "}" if labels else '"}'
     rows = []
     for k, v in m1.items():
-        if k.startswith(prefix):
-            le = k[len(prefix):-2]
+        if k.startswith(prefix) and k.endswith(suffix):
+            le = k[len(prefix):-len(suffix)]
             rows.append((float("inf") if le == "+Inf" else float(le), v - m0.get(k, 0.0)))
     rows.sort()
     if not rows or rows[-1][1] <= 0:
@@ -242,18 +247,30 @@ def _hist_quantile(m0: dict[str, float], m1: dict[str, float], family: str, q: f
     return float("inf")
 
 
+def _pcts(values: np.ndarray, qs: tuple[float, ...]) -> list[float]:
+    return [round(float(np.percentile(values, q)), 3) for q in qs] if values.size else []
+
+
 def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: argparse.Namespace,
                  stall: bool = False) -> dict[str, object]:
+    """One scenario. The emitter runs once, without a break: ``--warmup-seconds`` of frames first
+    (the labeler boots on the subject, the kernels and caches warm up), then the measured window.
+    Figures cover the frames of the window only (frame numbers ``warm`` .. ``warm + n - 1``), so
+    the subject's boot (~100 ms of label + solve, once per stream) is outside them."""
     src_port = _free_port(socket.SOCK_DGRAM)
     ws_port = _free_port(socket.SOCK_STREAM)
     env = {k: v for k, v in os.environ.items() if not k.startswith("VSTSTREAM_")}
     env["VSTSTREAM_PIPELINE_PROCESSING"] = args.processing
     env["VSTSTREAM_PIPELINE_QUEUE_FRAMES"] = str(args.queue_frames)
+    prefix = ["-m", "cProfile", "-o", args.profile_daemon] if args.profile_daemon else []
     daemon = subprocess.Popen(
-        [sys.executable, "-m", "vststream", "serve", "--source", f"udp://127.0.0.1:{src_port}",
+        [sys.executable, *prefix, "-m", "vststream", "serve", "--source", f"udp://127.0.0.1:{src_port}",
          "--ws", f"127.0.0.1:{ws_port}", "--log-level", "warning"],
         cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )
+    warm = int(rate * args.warmup_seconds)
+    n_frames = int(rate * seconds)
+    emit: subprocess.Popen[bytes] | None = None
     try:
         for _ in range(600):
             try:
@@ -261,13 +278,6 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
                     break
             except OSError:
                 time.sleep(0.1)
-        # warm up the labeler/solver (JIT) before measuring
-        warm = subprocess.run(
-            [sys.executable, str(EMIT), "--transport", "udp", "--to", f"127.0.0.1:{src_port}", "--scenario", "walk",
-             "--ghosts", "3", "--rate", str(rate), "--frames", str(rate * 2), "--seed", "7"],
-            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        )
-        assert warm.returncode == 0
         clients = subprocess.Popen(
             [sys.executable, __file__, "--client-mode", "--port", str(ws_port), "--n-clients", str(n_clients),
              "--clients-impl", args.clients_impl, "--stall-after", "500" if stall else "0"],
@@ -277,19 +287,25 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
         line = clients.stdout.readline()
         assert line.startswith("READY"), line
         time.sleep(0.5)
-        m0 = _metrics(ws_port)
-        rss0, cpu0, t0 = _rss_mb(daemon.pid), _cpu_s(daemon.pid), time.monotonic()
-        n_frames = int(rate * seconds)
         emit = subprocess.Popen(
             [sys.executable, str(EMIT), "--transport", "udp", "--to", f"127.0.0.1:{src_port}", "--scenario", "walk",
-             "--ghosts", "3", "--rate", str(rate), "--frames", str(n_frames), "--seed", "1"],
+             "--ghosts", "3", "--rate", str(rate), "--frames", str(warm + n_frames), "--seed", "1"],
             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )
+        # the window starts when the daemon has received the warm-up frames
+        m0 = _metrics(ws_port)
+        while emit.poll() is None:
+            m0 = _metrics(ws_port)
+            if sum(v for k, v in m0.items() if k.startswith("vststream_frames_in_total")) >= warm:
+                break
+            time.sleep(0.02)
+        rss0, cpu0, t0 = _rss_mb(daemon.pid), _cpu_s(daemon.pid), time.monotonic()
         rss_mid = []
         while emit.poll() is None:
             time.sleep(1.0)
             rss_mid.append(_rss_mb(daemon.pid))
         wall = time.monotonic() - t0
+        assert emit.returncode == 0, f"emitter exited with {emit.returncode}"
         time.sleep(1.0)
         cpu1, rss1 = _cpu_s(daemon.pid), _rss_mb(daemon.pid)
         m1 = _metrics(ws_port)
@@ -303,6 +319,8 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
         clients.wait(timeout=60)
         res = json.loads(res_line[7:])
     finally:
+        if emit is not None and emit.poll() is None:
+            emit.kill()
         daemon.terminate()
         try:
             daemon.wait(timeout=10)
@@ -312,36 +330,64 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
     def d(key: str) -> float:
         return m1.get(key, 0.0) - m0.get(key, 0.0)
 
+    lo, hi = warm, warm + n_frames
     published = d("vststream_frames_out_total")
     sent_in = sum(v for k, v in m1.items() if k.startswith("vststream_frames_in_total")) - sum(
         v for k, v in m0.items() if k.startswith("vststream_frames_in_total"))
     readers = list(range(1, n_clients)) if stall else list(range(n_clients))
-    per_client = [len(set(res["frames"][i])) for i in readers]
-    tot = np.array([v for i in readers for v in res["totals"][i]], dtype=float) / 1000.0
-    e2e = np.array([v for i in readers for v in res["e2e"][i]], dtype=float) / 1000.0
+    tot_l: list[int] = []
+    e2e_l: list[int] = []
+    cap_l: list[int] = []
+    per_client = []
+    for i in readers:
+        fr = np.asarray(res["frames"][i], dtype=np.int64)
+        inside = (fr >= lo) & (fr < hi)
+        per_client.append(int(np.unique(fr[inside]).size))
+        tot_l.extend(np.asarray(res["totals"][i], dtype=np.int64)[inside].tolist())
+        e2e_l.extend(np.asarray(res["e2e"][i], dtype=np.int64)[inside].tolist())
+        cap_l.extend(np.asarray(res["cap"][i], dtype=np.int64)[inside].tolist())
+    tot = np.array([v for v in tot_l if v >= 0], dtype=float) / 1000.0
+    e2e = np.array([v for v in e2e_l if v >= 0], dtype=float) / 1000.0
+    capl = np.array([v for v in cap_l if v >= 0], dtype=float) / 1000.0
+    stage_vals: dict[str, list[int]] = {}
+    for fr_no, lat in res["stages"]:
+        if lo <= fr_no < hi:
+            for k, v in lat.items():
+                stage_vals.setdefault(k, []).append(int(v))
+    worst = min(per_client) if per_client else 0
     out: dict[str, object] = {
         "scenario": name, "rate_hz": rate, "clients": n_clients, "seconds": round(wall, 1),
+        "load_avg_1m": round(os.getloadavg()[0], 2),
         "emitted": n_frames, "received_by_daemon": int(sent_in), "published": int(published),
         "process_drops": int(d('vststream_dropped_total{stage="process"}')),
-        "worst_client_frames": min(per_client) if per_client else 0,
-        "worst_client_pct_of_published": round(100.0 * min(per_client) / published, 3) if published else 0.0,
+        "worst_client_frames": worst,
+        "worst_client_pct_of_emitted": round(100.0 * worst / n_frames, 3) if n_frames else 0.0,
         "ws_client_drops": int(d("vststream_ws_client_dropped_total")),
-        "total_ms_p50_p99_p999": [round(float(np.percentile(tot, q)), 3) for q in (50, 99, 99.9)] if tot.size else [],
-        "publish_to_client_ms_p50_p99": [round(float(np.percentile(e2e, q)), 3) for q in (50, 99)] if e2e.size else [],
+        "total_ms_p50_p99_p999_max": _pcts(tot, (50, 99, 99.9, 100)),
+        "publish_to_client_ms_p50_p99": _pcts(e2e, (50, 99)),
+        # publish − capture time, less its smallest value (the emitter's capture clock starts before
+        # its first send): shows how far the daemon fell behind the emitter, including the time a
+        # datagram waited in the socket buffer, which latency_us (from the receive stamp) cannot see
+        "behind_emitter_ms_p50_p99_max": _pcts(capl - capl.min(), (50, 99, 100)) if capl.size else [],
         "stage_ms_p50_p99": {
-            k: [round(float(np.percentile(np.array(v) / 1000.0, q)), 3) for q in (50, 99)]
-            for k, v in res["stages"].items()
+            k: _pcts(np.array(v) / 1000.0, (50, 99)) for k, v in stage_vals.items()
         },
+        "fanout_ms_p50_p99_bucket": [
+            _hist_quantile(m0, m1, "vststream_stage_latency_us", q, 'stage="fanout"') / 1000.0 for q in (0.5, 0.99)
+        ],
+        "inline_frames": int(d("vststream_frames_inline_total")),
         "loop_lag_ms_p50_p99_bucket": [
             _hist_quantile(m0, m1, "vststream_loop_lag_us", q) / 1000.0 for q in (0.5, 0.99)
         ],
+        "gc_collections": int(sum(v for k, v in m1.items() if k.startswith("vststream_gc_pause_us_count"))
+                              - sum(v for k, v in m0.items() if k.startswith("vststream_gc_pause_us_count"))),
         "client_cpu_pct": round(100.0 * res["cpu"] / max(wall, 1e-9), 1),
         "daemon_cpu_pct": round(100.0 * (cpu1 - cpu0) / max(wall, 1e-9), 1),
         "daemon_rss_mb_start_end_max": [round(rss0, 1), round(rss1, 1), round(max(rss_mid or [rss1]), 1)],
     }
     if stall:
         out["stalled_client_frames"] = len(res["frames"][0])
-        out["stalled_clients_aborted"] = int(d("vststream_ws_stalled_total"))
+        out["stalled_clients_aborted"] = int(m1.get("vststream_ws_stalled_total", 0.0))
     return out
 
 
@@ -356,8 +402,12 @@ def main() -> int:
     ap.add_argument("--only", action="append", choices=["240x1", "1000x10", "240x200", "soak", "stall"])
     ap.add_argument("--seconds", type=float, default=10.0, help="measured seconds per scenario")
     ap.add_argument("--soak-seconds", type=float, default=20.0, help="soak duration (the target asks for 300)")
+    ap.add_argument("--warmup-seconds", type=float, default=2.0,
+                    help="frames emitted before the measured window (boot and warm-up), same emitter run")
     ap.add_argument("--processing", choices=["thread", "process", "inline"], default="thread")
     ap.add_argument("--queue-frames", type=int, default=2, help="pipeline.queue_frames of the daemon")
+    ap.add_argument("--profile-daemon", metavar="FILE", default="",
+                    help="run the daemon under cProfile and write its profile to FILE (figures are then slower)")
     args = ap.parse_args()
     if args.client_mode:
         asyncio.run(_client_main(args))

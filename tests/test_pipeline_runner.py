@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import threading
 import time
 
 import numpy as np
@@ -177,3 +178,70 @@ async def test_a_source_that_raises_is_reopened_not_fatal() -> None:
     )
     await _run(pipe, 1.0)
     assert len(made) >= 2 and len({f.t_capture_us - f.frame * 4000 for f in out.frames}) >= 2
+
+
+class PhasedEcho(EchoProcessor):
+    """Sleeps ``slow_s`` on the calls whose index is in ``slow_calls``; records the thread of each call."""
+
+    def __init__(self, skel: object, slow_calls: set[int], slow_s: float = 0.005) -> None:
+        super().__init__(skel)  # type: ignore[arg-type]
+        self.slow_calls = slow_calls
+        self.slow_s = slow_s
+        self.threads: list[int] = []
+
+    def process(self, frame: MarkerFrame) -> PoseFrame:
+        if len(self.threads) in self.slow_calls:
+            time.sleep(self.slow_s)
+        self.threads.append(threading.get_ident())
+        return super().process(frame)
+
+
+async def test_auto_processing_runs_cheap_frames_on_the_loop_and_slow_ones_in_the_worker() -> None:
+    out = Collect()
+    # the first 3 calls are slow (a boot), then cheap, then one slow call in the middle
+    proc = PhasedEcho(SKEL, slow_calls={0, 1, 2, 25})
+    reg = Registry()
+    pipe = Pipeline(
+        sources=[SourceSlot(url="list://a", factory=lambda: ListSource(_frames(60), gap_s=0.008))],
+        routes=[Route(sources=(0,), processor=proc)], publishers=[out], metrics=reg, restart_sources=False,
+        processing="auto",
+    )
+    pipe.inline_budget_us = 2000  # the slow calls sleep 5 ms
+    loop_thread = threading.get_ident()
+    await _run(pipe, 1.5)
+    t = proc.threads
+    assert len(t) == len(out.frames) >= 40
+    # the stream starts in the worker; the first cheap frame there brings the next ones onto the loop
+    assert all(x != loop_thread for x in t[:4]) and t[4] == loop_thread
+    # call 25 was slow on the loop: call 26 went to the worker, call 27 (after a cheap 26) is back
+    assert t[25] == loop_thread and t[26] != loop_thread and t[27] == loop_thread
+    assert reg.get("vststream_frames_inline_total") == sum(1 for x in t if x == loop_thread)
+    for f, x in zip(out.frames, t, strict=True):
+        # frames through the worker carry the two thread hand-overs as stages
+        assert ("dispatch" in f.latency_us and "return" in f.latency_us) == (x != loop_thread)
+
+
+class SilentSource(ListSource):
+    """Never yields a frame (a UDP port nobody sends to)."""
+
+    async def read(self) -> MarkerFrame | None:
+        await asyncio.Event().wait()
+        return None
+
+
+async def test_stop_ends_readers_waiting_on_silent_sources_and_processing() -> None:
+    for mode in ("auto", "thread", "inline"):
+        pipe = Pipeline(
+            sources=[SourceSlot(url="list://silent", factory=lambda: SilentSource([]))],
+            routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))], publishers=[Collect()], metrics=Registry(),
+            restart_sources=False, processing=mode,
+        )
+        await pipe.open_sources()
+        async with asyncio.TaskGroup() as tg:
+            tasks = pipe.start(tg)
+            await asyncio.sleep(0.05)
+            pipe.stop_sources()
+            _, pending = await asyncio.wait(tasks, timeout=2)
+            assert not pending, f"{mode}: tasks still running after stop_sources"
+        await pipe.close_sources()
+        pipe.shutdown_executors()

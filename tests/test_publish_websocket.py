@@ -327,3 +327,34 @@ async def test_slow_reader_on_latest_gets_fresh_frames_not_a_backlog() -> None:
             run = 1
     runs.append(run)
     assert len(runs) >= 3 and max(runs) <= 80, runs
+
+
+async def test_prebuilt_frames_and_deflate_clients_get_the_same_messages() -> None:
+    """A client without extensions gets the frame pre-built once and written as-is; one that
+    negotiated permessage-deflate goes through websockets' framing: both decode to the same."""
+    pub = await _publisher(compression=True)
+    try:
+        async with connect(pub.url, compression=None) as plain, connect(pub.url, compression="deflate") as deflated:
+            await _recv(plain)
+            await _recv(deflated)
+            await _wait_clients(pub, 2)
+            kinds = sorted(c.plain for c in pub._clients)
+            assert kinds == [False, True]
+            for i in range(5):
+                pub.publish(pose_frame(SKEL, i))
+                a, b = await _recv(plain), await _recv(deflated)
+                assert a == b and a["frame"] == i
+            # a binary subscriber on the pre-built path: a Binary frame the library decodes
+            await plain.send('{"type":"subscribe","format":"binary"}')
+            await asyncio.sleep(0.1)
+            pub.publish(pose_frame(SKEL, 7))
+            data = await asyncio.wait_for(plain.recv(), 5)
+            assert isinstance(data, bytes) and pose_binary.decode_frame(data).frame == 7
+            # a payload of 126..65535 bytes (16-bit length) and one over 65535 (64-bit length)
+            from vststream.publishers.websocket import _ws_header
+
+            assert _ws_header(0x1, 125) == b"\x81\x7d"
+            assert _ws_header(0x1, 300) == b"\x81\x7e\x01\x2c"
+            assert _ws_header(0x2, 70000) == b"\x82\x7f" + (70000).to_bytes(8, "big")
+    finally:
+        await pub.aclose()

@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import gc
 import importlib
 import logging
 import os
@@ -48,6 +49,10 @@ DRAIN_TIMEOUT_S = 0.3
 LOOP_LAG_PERIOD_S = 0.01
 #: GIL switch interval with a processing thread (Python's default is 5 ms, longer than a frame).
 GIL_SWITCH_INTERVAL_S = 0.0005
+#: Young-generation threshold of the garbage collector once the daemon runs (Python's default is
+#: 700 allocations). Everything built at start-up is frozen out of the collector first, so a
+#: collection only walks what the last frames allocated; a higher threshold makes them rarer.
+GC_GEN0_THRESHOLD = 10_000
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -198,6 +203,7 @@ class Daemon:
         self._templates: dict[str, Any] = {}
         self._skeletons: dict[str, Skeleton] = {}
         self._calibration_tap: _CalibrationTap | None = None
+        self._gc_restore: tuple[Callable[[str, dict[str, int]], None], tuple[int, int, int]] | None = None
 
     # -- health ----------------------------------------------------------------------------
 
@@ -293,7 +299,7 @@ class Daemon:
             sources=slots, routes=routes, publishers=self.publishers, metrics=self.metrics, raw_taps=taps,
             merge_window_us=int(self.cfg.get("pipeline", "merge_window_us")),
             restart_sources=bool(self.cfg.get("pipeline", "restart_sources")),
-            processing="inline" if self.cfg.get("pipeline", "processing") == "inline" else "thread",
+            processing=_pipeline_mode(str(self.cfg.get("pipeline", "processing"))),
             queue_frames=int(self.cfg.get("pipeline", "queue_frames")),
         )
 
@@ -331,6 +337,7 @@ class Daemon:
                 opened.append(p)
                 p.set_topology(topo)
             await pipeline.open_sources()
+            self._tune_gc()
             self._announce(subjects)
             async with asyncio.TaskGroup() as tg:
                 tasks = pipeline.start(tg)
@@ -348,6 +355,7 @@ class Daemon:
                 for t in pending:
                     t.cancel()
         finally:
+            self._untune_gc()
             if self.pipeline is not None:
                 await pipeline.close_sources()
                 pipeline.shutdown_executors()
@@ -408,6 +416,40 @@ class Daemon:
                      s.name, len(frames), path, result.report.format())
             self.announce(f"vststream: calibrated {s.name} -> {path}")
 
+    def _tune_gc(self) -> None:
+        """Freeze what start-up built (models, compiled kernels, the processor's caches) out of the
+        garbage collector, raise the young-generation threshold, and time every collection
+        (``vststream_gc_pause_us``): a collection is a pause of the loop and of label + solve."""
+        self.metrics.declare(
+            "vststream_gc_pause_us", "histogram", "Garbage-collector pauses of the daemon, µs, per generation."
+        )
+        hists = [self.metrics.histogram("vststream_gc_pause_us", generation=str(g)) for g in range(3)]
+        started = [0]
+
+        def on_gc(phase: str, info: dict[str, int]) -> None:
+            if phase == "start":
+                started[0] = time.perf_counter_ns()
+            else:
+                hists[min(2, int(info.get("generation", 2)))].observe((time.perf_counter_ns() - started[0]) / 1000.0)
+
+        gc.callbacks.append(on_gc)
+        self._gc_restore = (on_gc, gc.get_threshold())
+        if GC_GEN0_THRESHOLD > 0:
+            gc.collect()
+            gc.freeze()
+            _, g1, g2 = gc.get_threshold()
+            gc.set_threshold(GC_GEN0_THRESHOLD, g1, g2)
+
+    def _untune_gc(self) -> None:
+        if self._gc_restore is None:
+            return
+        cb, threshold = self._gc_restore
+        self._gc_restore = None
+        with contextlib.suppress(ValueError):
+            gc.callbacks.remove(cb)
+        gc.set_threshold(*threshold)
+        gc.unfreeze()
+
     async def _loop_lag_probe(self) -> None:
         """How late the event loop wakes a 10 ms timer: the cost of everything else sharing the loop."""
         self.metrics.declare(
@@ -434,6 +476,17 @@ class Daemon:
                 self.announce("vststream: udp out  " + ", ".join(f"{h}:{pt}" for h, pt in p.settings.targets))
             if isinstance(p, RecordPublisher):
                 self.announce(f"vststream: recording into {p.settings.directory}")
+
+
+def _pipeline_mode(processing: str) -> str:
+    """The config's ``pipeline.processing`` → the pipeline's mode."""
+    if processing == "inline":
+        return "inline"
+    if processing == "process":
+        return "thread"  # the worker thread only waits on the child's pipe: never on the loop
+    # "thread": label + solve on the loop while frames are cheap (no thread hop, no GIL hand-over),
+    # in the worker thread while they are slow (booting a subject), so the loop stays responsive
+    return "auto"
 
 
 def _first_leaf(exc: BaseException) -> BaseException:

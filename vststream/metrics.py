@@ -92,6 +92,9 @@ class Registry:
         self._values[name][tuple(sorted(labels.items()))] = value
 
     def get(self, name: str, **labels: str) -> float:
+        """The current value (the collectors run first, as for ``render``)."""
+        for fn in self._collectors:
+            fn()
         return self._values[name].get(tuple(sorted(labels.items())), 0.0)
 
     def histogram(self, name: str, **labels: str) -> Histogram:

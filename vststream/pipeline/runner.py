@@ -2,8 +2,19 @@
 
 Every hand-over is a ``LatestChannel``: when the processor falls behind, the newest frame wins
 and the drop is counted. Each frame keeps its capture time and gets its per-stage latencies
-stamped (``ingest`` = processing start − receive; the processor adds ``label`` and ``solve``;
-``publish`` = hand-over to publishers − end of processing; ``total`` = publish − receive).
+stamped (µs): ``ingest`` = processing start − receive; the processor adds ``label`` and ``solve``,
+and ``pack`` is the rest of its ``process()`` call; a frame that went through the worker thread
+adds ``dispatch`` (handed over → the worker started it) and ``return`` (the worker finished → the
+loop has it again); ``publish`` = hand-over to the publishers − end of processing; ``total`` =
+publish − receive. The fan-out itself (encode + write to every client) is the metric stage
+``fanout``; it cannot be in the frame it sends.
+
+Processing modes: ``"auto"`` (the daemon's ``thread``) runs label + solve on the event loop while
+frames are cheap and in the route's worker thread while they are slow (a boot); ``"thread"``
+always in the worker (used for a child process, whose round trip must never block the loop);
+``"inline"`` always on the loop. Measured with benchmarks/bench_e2e.py: on the loop a frame saves
+the two thread wake-ups and the GIL hand-overs (a thread competing with the loop for the GIL cut
+1 000 Hz to ~6 000 of 10 000 frames processed, with the daemon not even CPU-bound).
 
 Sources are opened through factories so a source that fails or ends can be reopened with a capped
 backoff (the one reconnect loop of the daemon). Frames from several sources are either merged by
@@ -20,13 +31,13 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
 
 from vststream.errors import SourceError
 from vststream.frames import MarkerFrame, PoseFrame, now_us
-from vststream.metrics import Registry
+from vststream.metrics import Histogram, Registry
 from vststream.pipeline.channel import ChannelClosed, LatestChannel
 from vststream.publishers.base import Publisher, SubjectTopology
 from vststream.sources.base import Source
@@ -42,6 +53,18 @@ DEFAULT_MERGE_WINDOW_US = 2000
 #: labeled and solved. Beyond it the oldest is dropped (latest wins). 2 absorbs one slow frame (a
 #: re-acquisition) without a drop while keeping the added delay to two frame periods.
 PROCESS_CHANNEL_CAPACITY = 2
+
+
+#: ``processing`` modes of the pipeline: label + solve always in the route's worker thread; always
+#: on the event loop; or on the event loop while frames are cheap and in the worker while they are
+#: not ("auto").
+PROCESSING_MODES = ("auto", "thread", "inline")
+#: "auto": a frame whose label + solve took longer than this (µs) sends the next ones to the worker
+#: thread, and one that took less in the worker brings them back to the loop. Tracking costs ~0.5 ms
+#: a frame here; booting a subject or searching for a lost one costs 2-100 ms, which on the loop
+#: would hold back every socket. On the loop a frame saves the two thread wake-ups (~0.15 ms at
+#: p50, ~0.6 ms at p99 measured at 240 Hz) and the GIL hand-overs.
+INLINE_BUDGET_US = 10_000
 
 
 class Processor(Protocol):
@@ -118,15 +141,25 @@ class _Merger:
         )
 
 
+def _timed_process(proc: Processor, frame: MarkerFrame) -> tuple[PoseFrame, int, int]:
+    """Runs in the worker thread: the pose and when ``process()`` started and ended (µs)."""
+    t0 = now_us()
+    pose = proc.process(frame)
+    return pose, t0, now_us()
+
+
 def declare_metrics(reg: Registry) -> None:
     reg.declare("vststream_frames_in_total", "counter", "Marker frames received, per source.")
     reg.declare("vststream_frames_processed_total", "counter", "Frames labeled and solved.")
+    reg.declare("vststream_frames_inline_total", "counter",
+                "Frames labeled and solved on the event loop rather than in the worker thread.")
     reg.declare("vststream_frames_out_total", "counter", "Pose frames handed to the publishers.")
     reg.declare("vststream_dropped_total", "counter", "Frames dropped because a stage fell behind, per stage.")
     reg.declare("vststream_corrupt_total", "counter", "Corrupt input counted by the sources, per source and kind.")
     reg.declare("vststream_source_restarts_total", "counter", "Times a source was reopened after failing or ending.")
     reg.declare("vststream_process_errors_total", "counter", "Frames the processor raised on (dropped).")
-    reg.declare("vststream_stage_latency_us", "histogram", "Per-stage latency of published frames, µs.")
+    reg.declare("vststream_stage_latency_us", "histogram",
+                "Per-stage latency of published frames, µs (stage fanout: handing one frame to every publisher).")
 
 
 class Pipeline:
@@ -142,17 +175,22 @@ class Pipeline:
         raw_taps: Sequence[Callable[[MarkerFrame], None]] = (),
         merge_window_us: int = DEFAULT_MERGE_WINDOW_US,
         restart_sources: bool = True,
-        processing: str = "thread",
+        processing: str = "auto",
         queue_frames: int = PROCESS_CHANNEL_CAPACITY,
     ) -> None:
-        if processing not in ("thread", "inline"):
-            raise ValueError(f"processing must be 'thread' or 'inline', got {processing!r}")
+        if processing not in PROCESSING_MODES:
+            raise ValueError(f"processing must be one of {', '.join(PROCESSING_MODES)}, got {processing!r}")
         self.processing = processing
-        #: One worker thread per route: the loop keeps reading sockets and sending frames while a
-        #: frame is labeled and solved, so the newest input is what gets processed next.
+        #: One worker thread per route ("thread" and "auto"): the loop keeps reading sockets and
+        #: sending frames while a frame is labeled and solved, so the newest input is what gets
+        #: processed next.
         self._executors = [
             ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"process{i}") for i in range(len(routes))
-        ] if processing == "thread" else []
+        ] if processing != "inline" else []
+        #: held while ``call_processors`` runs a method in a route's worker, so no frame is
+        #: processed inline at the same time
+        self._route_locks = [asyncio.Lock() for _ in routes]
+        self.inline_budget_us = INLINE_BUDGET_US
         self.slots = list(sources)
         self.routes = list(routes)
         self.publishers = list(publishers)
@@ -167,9 +205,18 @@ class Pipeline:
         self._mergers = [_Merger(len(r.sources), merge_window_us) for r in self.routes]
         #: monotonic time of the last frame from any source (None = none yet).
         self.last_frame_monotonic: float | None = None
+        #: running totals, copied into the registry when it is rendered (cheaper than a labelled
+        #: increment per frame)
         self.frames_out = 0
+        self.frames_processed = 0
+        self.frames_inline = 0
+        self.dropped_process = 0
         self._stopping = asyncio.Event()
+        self._readers: list[asyncio.Task[None]] = []
+        self._awaiting_frame = [False] * len(self.slots)
         declare_metrics(metrics)
+        self._stage_hists: dict[str, Histogram] = {}
+        self._fanout_hist = metrics.histogram("vststream_stage_latency_us", stage="fanout")
         metrics.add_collector(self._collect)
 
     # -- topology --------------------------------------------------------------------------
@@ -203,13 +250,21 @@ class Pipeline:
             slot.source = src
 
     def start(self, tg: asyncio.TaskGroup) -> list[asyncio.Task[None]]:
-        tasks = [tg.create_task(self._read_source(i), name=f"source:{s.url}") for i, s in enumerate(self.slots)]
+        self._readers = [tg.create_task(self._read_source(i), name=f"source:{s.url}") for i, s in enumerate(self.slots)]
+        tasks = list(self._readers)
         tasks += [tg.create_task(self._process(i), name=f"process:{i}") for i in range(len(self.routes))]
         return tasks
 
     def stop_sources(self) -> None:
-        """Ask every source reader to stop; processing drains what is in the channels."""
+        """Ask every source reader to stop; processing drains what is in the channels, then ends."""
         self._stopping.set()
+        for i, task in enumerate(self._readers):
+            # a reader waiting for its next frame is cancelled (it returns); one that is reopening
+            # its source sees the event at its next step
+            if self._awaiting_frame[i] and not task.done():
+                task.cancel()
+        for ch in self._channels:
+            ch.close()
 
     async def close_sources(self) -> None:
         for slot in self.slots:
@@ -222,57 +277,59 @@ class Pipeline:
     async def _read_source(self, idx: int) -> None:
         slot = self.slots[idx]
         backoff = BACKOFF_FIRST_S
-        stop = asyncio.ensure_future(self._stopping.wait())
-        try:
-            while not self._stopping.is_set():
-                if slot.source is None:
-                    src = slot.factory()
+        while not self._stopping.is_set():
+            if slot.source is None:
+                src = slot.factory()
+                try:
+                    await src.__aenter__()
+                except (SourceError, OSError) as exc:
+                    log.warning("source %s: cannot reopen (%s); retrying in %.1f s", slot.url, exc, backoff)
+                    await self._sleep_or_stop(backoff)
+                    backoff = min(backoff * 2, BACKOFF_MAX_S)
+                    continue
+                slot.source = src
+                slot.corrupt_seen = {}
+                slot.restarts += 1
+                self.metrics.inc("vststream_source_restarts_total", source=slot.url)
+                log.info("source %s reopened", slot.url)
+            src = slot.source
+            ended = False
+            try:
+                while True:
+                    # awaited directly (no task, no asyncio.wait per frame): stop_sources()
+                    # cancels this await
+                    self._awaiting_frame[idx] = True
                     try:
-                        await src.__aenter__()
-                    except (SourceError, OSError) as exc:
-                        log.warning("source %s: cannot reopen (%s); retrying in %.1f s", slot.url, exc, backoff)
-                        await self._sleep_or_stop(backoff)
-                        backoff = min(backoff * 2, BACKOFF_MAX_S)
-                        continue
-                    slot.source = src
-                    slot.corrupt_seen = {}
-                    slot.restarts += 1
-                    self.metrics.inc("vststream_source_restarts_total", source=slot.url)
-                    log.info("source %s reopened", slot.url)
-                src = slot.source
-                ended = False
-                try:
-                    while True:
-                        nxt = asyncio.ensure_future(src.__anext__())
-                        done, _ = await asyncio.wait({nxt, stop}, return_when=asyncio.FIRST_COMPLETED)
-                        if nxt not in done:
-                            nxt.cancel()
+                        frame = await src.__anext__()
+                    except StopAsyncIteration:
+                        ended = True
+                        break
+                    except asyncio.CancelledError:
+                        if self._stopping.is_set():
                             return
-                        try:
-                            frame = nxt.result()
-                        except StopAsyncIteration:
-                            ended = True
-                            break
-                        backoff = BACKOFF_FIRST_S
-                        self._on_frame(idx, frame)
-                except (OSError, SourceError) as exc:
-                    log.warning("source %s failed: %s", slot.url, exc)
-                except Exception:  # a bug in one source must not stop the daemon: log it, reopen
-                    log.exception("source %s raised; reopening it", slot.url)
-                if ended:
-                    log.info("source %s ended", slot.url)
-                try:
-                    await src.aclose()
-                except Exception:
-                    log.exception("closing source %s", slot.url)
-                slot.source = None
-                if ended and not self.restart_sources:
-                    slot.ended = True
-                    return
-                await self._sleep_or_stop(backoff)
-                backoff = min(backoff * 2, BACKOFF_MAX_S)
-        finally:
-            stop.cancel()
+                        raise
+                    finally:
+                        self._awaiting_frame[idx] = False
+                    backoff = BACKOFF_FIRST_S
+                    self._on_frame(idx, frame)
+                    if self._stopping.is_set():
+                        return
+            except (OSError, SourceError) as exc:
+                log.warning("source %s failed: %s", slot.url, exc)
+            except Exception:  # a bug in one source must not stop the daemon: log it, reopen
+                log.exception("source %s raised; reopening it", slot.url)
+            if ended:
+                log.info("source %s ended", slot.url)
+            try:
+                await src.aclose()
+            except Exception:
+                log.exception("closing source %s", slot.url)
+            slot.source = None
+            if ended and not self.restart_sources:
+                slot.ended = True
+                return
+            await self._sleep_or_stop(backoff)
+            backoff = min(backoff * 2, BACKOFF_MAX_S)
 
     async def _sleep_or_stop(self, seconds: float) -> None:
         with contextlib.suppress(TimeoutError):
@@ -282,79 +339,110 @@ class Pipeline:
         slot = self.slots[idx]
         slot.frames += 1
         self.last_frame_monotonic = time.monotonic()
-        self.metrics.inc("vststream_frames_in_total", source=slot.url)
         for tap in self.raw_taps:
             tap(frame)
         r_i = self._route_of.get(idx)
         if r_i is None:
             return
         ch = self._channels[r_i]
+        if ch.closed:  # stopping: the frame arrived after the channel was closed
+            return
         if len(self.routes[r_i].sources) == 1:
-            outs = [frame]
-        else:
-            outs = self._mergers[r_i].add(self.routes[r_i].sources.index(idx), frame)
-        for f in outs:
+            if not ch.put(frame):
+                self.dropped_process += 1
+            return
+        for f in self._mergers[r_i].add(self.routes[r_i].sources.index(idx), frame):
             if not ch.put(f):
-                self.metrics.inc("vststream_dropped_total", stage="process")
-
-    async def _next_frame(self, ch: LatestChannel[MarkerFrame], stop: asyncio.Future[Any]) -> MarkerFrame | None:
-        """The next frame to process, or None when the pipeline stops."""
-        frame = ch.get_nowait()
-        if frame is not None:
-            return frame
-        if self._stopping.is_set():
-            return None
-        getter: asyncio.Future[Any] = asyncio.ensure_future(ch.get())
-        done, _ = await asyncio.wait({getter, stop}, return_when=asyncio.FIRST_COMPLETED)
-        if getter not in done:
-            getter.cancel()
-            return None
-        try:
-            got: MarkerFrame = getter.result()
-            return got
-        except ChannelClosed:
-            return None
+                self.dropped_process += 1
 
     async def _process(self, r_i: int) -> None:
+        if self.processing == "inline":
+            await self._process_inline(r_i)
+        else:
+            await self._process_threaded(r_i, self._executors[r_i], auto=self.processing == "auto")
+
+    async def _process_inline(self, r_i: int) -> None:
+        """Label + solve on the event loop: no thread hop, no GIL hand-over; the loop runs the
+        sockets between two frames."""
         ch = self._channels[r_i]
         proc = self.routes[r_i].processor
+        while True:
+            try:
+                frame = await ch.get()
+            except ChannelClosed:
+                return
+            t_start = now_us()
+            try:
+                pose = proc.process(frame)
+            except Exception:
+                self._process_failed(frame)
+                continue
+            t_done = now_us()
+            self.frames_inline += 1
+            self._processed(frame, pose, t_start, t_start, t_done, t_done)
+            if len(ch):
+                # a frame is already waiting: let the sockets and relays run before it
+                await asyncio.sleep(0)
+
+    async def _process_threaded(self, r_i: int, executor: ThreadPoolExecutor, *, auto: bool) -> None:
+        """Label + solve in the route's worker thread. The next frame is handed to the worker
+        *before* the current one is published, so label + solve of frame n+1 overlap the fan-out
+        of frame n (as far as the GIL lets them).
+
+        ``auto``: while frames cost less than ``inline_budget_us`` they run on the loop instead
+        (no thread hop); one that costs more sends the following ones to the worker. The stream
+        starts in the worker: the first frames boot the subjects.
+        """
+        ch = self._channels[r_i]
+        proc = self.routes[r_i].processor
+        lock = self._route_locks[r_i]
         loop = asyncio.get_running_loop()
-        stop = asyncio.ensure_future(self._stopping.wait())
-        executor = self._executors[r_i] if self._executors else None
-        # thread mode: the next frame is handed to the worker *before* the current one is published,
-        # so label + solve of frame n+1 overlap the fan-out of frame n
-        pending: tuple[MarkerFrame, int, asyncio.Future[PoseFrame]] | None = None
+        budget = self.inline_budget_us
+        inline = False
+
+        def submit(frame: MarkerFrame) -> tuple[MarkerFrame, int, asyncio.Future[tuple[PoseFrame, int, int]]]:
+            return frame, now_us(), loop.run_in_executor(executor, _timed_process, proc, frame)
+
+        pending: tuple[MarkerFrame, int, asyncio.Future[tuple[PoseFrame, int, int]]] | None = None
         try:
             while True:
                 if pending is None:
-                    frame = await self._next_frame(ch, stop)
-                    if frame is None:
+                    try:
+                        frame = await ch.get()
+                    except ChannelClosed:
                         return
-                    t_start = now_us()
-                    if executor is None:
+                    if inline and not lock.locked():
+                        t_start = now_us()
                         try:
                             pose = proc.process(frame)
                         except Exception:
                             self._process_failed(frame)
                             continue
-                        self._processed(frame, pose, t_start)
-                        await asyncio.sleep(0)  # let the relays and the sockets run between frames
+                        t_end = now_us()
+                        self.frames_inline += 1
+                        self._processed(frame, pose, t_start, t_start, t_end, t_end)
+                        if t_end - t_start > budget:
+                            inline = False
+                        if len(ch):
+                            await asyncio.sleep(0)  # let the sockets run before the next frame
                         continue
-                    pending = (frame, t_start, loop.run_in_executor(executor, proc.process, frame))
-                frame, t_start, fut = pending
+                    pending = submit(frame)
+                frame, t_submit, fut = pending
                 pending = None
                 try:
-                    pose = await fut
+                    pose, t_start, t_end = await fut
                 except Exception:
                     self._process_failed(frame)
                     continue
-                nxt = ch.get_nowait()
-                if nxt is not None:
-                    pending = (nxt, now_us(), loop.run_in_executor(executor, proc.process, nxt))
-                self._processed(frame, pose, t_start)
-                await asyncio.sleep(0)
+                t_back = now_us()
+                if auto:
+                    inline = t_end - t_start <= budget
+                if not inline:
+                    nxt = ch.get_nowait()
+                    if nxt is not None:
+                        pending = submit(nxt)
+                self._processed(frame, pose, t_submit, t_start, t_end, t_back)
         finally:
-            stop.cancel()
             if pending is not None:
                 pending[2].cancel()
 
@@ -368,7 +456,8 @@ class Pipeline:
             if fn is None:
                 continue
             if self._executors:
-                await loop.run_in_executor(self._executors[i], fn, *args)
+                async with self._route_locks[i]:
+                    await loop.run_in_executor(self._executors[i], fn, *args)
             else:
                 fn(*args)
             n += 1
@@ -382,14 +471,27 @@ class Pipeline:
         self.metrics.inc("vststream_process_errors_total")
         log.exception("processor failed on frame %d from %s (frame dropped)", frame.frame, frame.source_id)
 
-    def _processed(self, frame: MarkerFrame, pose: PoseFrame, t_start: int) -> None:
-        self.metrics.inc("vststream_frames_processed_total")
-        t_done = now_us()
+    def _processed(
+        self, frame: MarkerFrame, pose: PoseFrame, t_submit: int, t_start: int, t_end: int, t_back: int
+    ) -> None:
+        """Stamp the stages up to the end of processing and publish.
+
+        ``t_submit``: handed to processing; ``t_start`` / ``t_end``: ``process()`` ran (in the
+        worker thread, or inline: then ``t_start == t_submit``); ``t_back``: the event loop has the
+        result again.
+        """
+        self.frames_processed += 1
         lat = pose.latency_us
-        lat["ingest"] = max(0, t_start - frame.t_receive_us)
+        lat["ingest"] = max(0, t_submit - frame.t_receive_us)
+        if t_start != t_submit or t_back != t_end:
+            lat["dispatch"] = max(0, t_start - t_submit)  # worker thread wake-up
+            lat["return"] = max(0, t_back - t_end)  # event loop wake-up (and the GIL)
         if "label" not in lat and "solve" not in lat:
-            lat["solve"] = t_done - t_start
-        self.publish(pose, t_done)
+            lat["solve"] = t_end - t_start
+        else:
+            # process() time outside label and solve (prediction bookkeeping, pose packing)
+            lat["pack"] = max(0, t_end - t_start - lat.get("label", 0) - lat.get("solve", 0))
+        self.publish(pose, t_back)
 
     def publish(self, pose: PoseFrame, t_processed_us: int) -> None:
         t_pub = now_us()
@@ -402,11 +504,23 @@ class Pipeline:
             except Exception:
                 log.exception("publisher %s failed on frame %d", type(p).__name__, pose.frame)
         self.frames_out += 1
-        self.metrics.inc("vststream_frames_out_total")
+        hists = self._stage_hists
         for stage, v in lat.items():
-            self.metrics.histogram("vststream_stage_latency_us", stage=stage).observe(v)
+            h = hists.get(stage)
+            if h is None:
+                h = hists[stage] = self.metrics.histogram("vststream_stage_latency_us", stage=stage)
+            h.observe(v)
+        # the fan-out of this frame (encode + write to every client) cannot be in the frame itself
+        self._fanout_hist.observe(now_us() - t_pub)
 
     def _collect(self) -> None:
+        m = self.metrics
+        m.set("vststream_frames_processed_total", self.frames_processed)
+        m.set("vststream_frames_inline_total", self.frames_inline)
+        m.set("vststream_frames_out_total", self.frames_out)
+        m.set("vststream_dropped_total", self.dropped_process, stage="process")
+        for slot in self.slots:
+            m.set("vststream_frames_in_total", slot.frames, source=slot.url)
         for slot in self.slots:
             src = slot.source
             if src is None:

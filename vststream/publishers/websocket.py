@@ -27,6 +27,7 @@ import importlib
 import logging
 import socket
 import ssl
+import struct
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
@@ -106,8 +107,8 @@ class _Client:
     """One connected client: its subscription, its one-frame slot and its control queue."""
 
     __slots__ = (
-        "busy_since", "closing_since", "control", "dropped_pending", "dropped_total", "seen", "sent", "slot",
-        "sub", "wake", "ws",
+        "busy_since", "closing_since", "control", "dropped_pending", "dropped_total", "plain", "seen", "sent",
+        "slot", "sub", "wake", "ws",
     )
 
     def __init__(self, ws: ServerConnection) -> None:
@@ -122,6 +123,9 @@ class _Client:
         self.dropped_total = 0
         self.busy_since: float | None = None
         self.closing_since: float | None = None
+        #: no extension (permessage-deflate) negotiated: a data frame on the wire is just header +
+        #: payload, so the pre-built frame of ``_framed`` can be written to the transport directly
+        self.plain = not ws.protocol.extensions
 
     def offer(self, enc: FrameEncoder, write_limit: int) -> bool:
         """Send or queue one frame; returns False when it replaced an unsent one.
@@ -147,11 +151,15 @@ class _Client:
             and ws.transport.get_write_buffer_size() == 0
         ):
             try:
-                if sub.format == FORMAT_BINARY:
-                    ws.protocol.send_binary(_binary(enc, sub))
+                if self.plain:
+                    # no extension: the frame is the same bytes for every such client, built once
+                    ws.transport.write(_framed(enc, sub))
                 else:
-                    ws.protocol.send_text(enc.json(sub))
-                ws.send_data()
+                    if sub.format == FORMAT_BINARY:
+                        ws.protocol.send_binary(_binary(enc, sub))
+                    else:
+                        ws.protocol.send_text(enc.json(sub))
+                    ws.send_data()
             except Exception:  # a connection failing under us: leave it to the handler
                 return True
             self.sent += 1
@@ -485,6 +493,38 @@ def _binary(enc: FrameEncoder, sub: Subscription) -> bytes:
     data = enc.cached(key)
     if data is None:
         data = pose_binary.encode_frame(enc.frame, t_publish_us=enc.t_publish_us, subjects=sub.subjects, fields=sub.fields)
+        enc.store(key, data)
+    return data
+
+
+#: FrameEncoder cache keys of the whole WebSocket frame (header + payload) per format.
+_FRAMED_FORMAT = {FORMAT_BINARY: "ws-frame-binary"}
+
+
+def _ws_header(opcode: int, length: int) -> bytes:
+    """RFC 6455 header of an unfragmented, unmasked (server to client) frame without RSV bits."""
+    if length < 126:
+        return struct.pack("!BB", 0x80 | opcode, length)
+    if length < 65536:
+        return struct.pack("!BBH", 0x80 | opcode, 126, length)
+    return struct.pack("!BBQ", 0x80 | opcode, 127, length)
+
+
+def _framed(enc: FrameEncoder, sub: Subscription) -> bytes:
+    """This frame for this subscription as one complete WebSocket frame, ready for
+    ``transport.write``: built once per frame per distinct subscription, then the same bytes go
+    to every client without an extension (websockets' ``send_text`` + ``send_data`` would frame
+    and copy it again for each client: ~10 µs a client here)."""
+    subjects, fields, fmt = sub.encoding_key
+    key = (subjects, fields, _FRAMED_FORMAT.get(fmt, "ws-frame-text"))
+    data = enc.cached(key)
+    if data is None:
+        if fmt == FORMAT_BINARY:
+            payload = _binary(enc, sub)
+            data = _ws_header(0x2, len(payload)) + payload
+        else:
+            payload = enc.json(sub)
+            data = _ws_header(0x1, len(payload)) + payload
         enc.store(key, data)
     return data
 

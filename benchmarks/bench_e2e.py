@@ -5,15 +5,23 @@ in another process on loopback. Prints the figures of issue 5's Targets section.
     python benchmarks/bench_e2e.py --only 240x1 --seconds 20
     python benchmarks/bench_e2e.py --only soak --soak-seconds 300   # the 5-minute soak
     python benchmarks/bench_e2e.py --clients-impl raw   # a minimal RFC 6455 reader (cheaper per message)
+    python benchmarks/bench_e2e.py --only 1000x10 --profile-daemon /tmp/d.prof   # where the daemon's time goes
 
 Scenarios: ``240x1`` (240 Hz, 1 client), ``1000x10``, ``240x200``, ``soak`` (120 Hz, 500 clients, RSS at
 start and end), ``stall`` (1000 Hz, 9 readers + 1 client that stops reading after 500 frames).
 
-Figures per scenario: frames sent by the emitter, published by the daemon (the rest were dropped by
-the latest-wins stage in front of label+solve, counted in /metrics), delivered to the worst client
-(÷ published), the server's receive→publish latency ``latency_us.total`` (p50/p99/p99.9 over every
-frame every client got), publish→client latency, daemon CPU and RSS. Both processes share this
-2-core machine with the emitter (and with other sessions): the figures are what this machine gave.
+One emitter run per scenario: ``--warmup-seconds`` of frames (the labeler boots on the subject),
+then the measured window; every figure covers the window's frame numbers only. (Restarting the
+emitter for the window made the subject jump, and the ~100 ms re-boot fell inside the window.)
+
+Figures per scenario: frames sent by the emitter, received and published by the daemon (the rest
+were dropped by the latest-wins stage in front of label+solve, counted in /metrics), delivered to
+the worst client (÷ emitted), the server's receive→publish latency ``latency_us.total``
+(p50/p99/p99.9/max over every frame every client got) and every stage of ``latency_us`` (from one
+client), the fan-out per frame (``/metrics`` stage ``fanout``, bucket bounds), how far the daemon
+fell behind the emitter (which also sees datagrams waiting in the socket buffer), publish→client
+latency, GC collections, daemon CPU and RSS. Both processes share this 2-core machine with the
+emitter (and with other sessions): the figures are what this machine gave; quote medians of runs.
 """
 
 from __future__ import annotations

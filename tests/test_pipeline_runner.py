@@ -245,3 +245,73 @@ async def test_stop_ends_readers_waiting_on_silent_sources_and_processing() -> N
             assert not pending, f"{mode}: tasks still running after stop_sources"
         await pipe.close_sources()
         pipe.shutdown_executors()
+
+
+class LaggingSource(ListSource):
+    """Frame i comes ``gap_of(i)`` s after the previous one (0: in the next loop iteration, as
+    datagrams waiting in a socket buffer do), its capture time ``lag_of(i)`` µs before it is read."""
+
+    def __init__(self, n: int, lag_of: object, gap_of: object) -> None:
+        super().__init__(_frames(n))
+        self.lag_of = lag_of
+        self.gap_of = gap_of
+        self.i = 0
+
+    async def read(self) -> MarkerFrame | None:
+        if not self.frames:
+            return None
+        f = self.frames.pop(0)
+        await asyncio.sleep(self.gap_of(self.i))  # type: ignore[operator]
+        lag = self.lag_of(self.i)  # type: ignore[operator]
+        self.i += 1
+        return MarkerFrame.create(f.points, frame=f.frame, t_capture_us=now_us() - lag, source_id=f.source_id)
+
+
+async def test_stale_frames_are_dropped_unprocessed_and_a_clock_jump_is_followed() -> None:
+    for mode in ("auto", "inline"):
+        # frames 20..29 come at once, 50 ms late (they waited in a socket buffer): each one with a
+        # newer one behind it is dropped unprocessed, counted; 29, the newest, is processed
+        out = Collect()
+        reg = Registry()
+        pipe = Pipeline(
+            sources=[SourceSlot(url="list://a", factory=lambda: LaggingSource(
+                40, lambda i: 50_000 if 20 <= i < 30 else 0, lambda i: 0 if 20 < i < 30 else 0.003))],
+            routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))], publishers=[out], metrics=reg,
+            restart_sources=False, processing=mode,
+        )
+        await _run(pipe, 0.6)
+        got = {f.frame for f in out.frames}
+        assert got == set(range(40)) - set(range(20, 29)), mode
+        assert reg.get("vststream_stale_dropped_total") == 9
+        assert reg.get("vststream_dropped_total", stage="process") == 9
+    # from frame 10 on, the capture clock is 5 s behind for good, the frames come one at a time:
+    # nothing newer is ever waiting, so none is dropped
+    out = Collect()
+    reg = Registry()
+    pipe = Pipeline(
+        sources=[SourceSlot(url="list://a", factory=lambda: LaggingSource(
+            100, lambda i: 5_000_000 if i >= 10 else 0, lambda i: 0.004))],
+        routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))], publishers=[out], metrics=reg,
+        restart_sources=False,
+    )
+    await _run(pipe, 0.8)
+    frames = [f.frame for f in out.frames]
+    assert len(frames) > 50 and frames == list(range(len(frames)))
+    assert reg.get("vststream_stale_dropped_total") == 0
+
+
+def test_a_capture_clock_that_jumped_is_followed_after_a_second() -> None:
+    pipe = Pipeline(
+        sources=[SourceSlot(url="list://a", factory=lambda: ListSource([]))],
+        routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))], publishers=[], metrics=Registry(),
+    )
+
+    def frame(lag_us: int) -> MarkerFrame:
+        return MarkerFrame.create(np.zeros((1, 3)), t_capture_us=now_us() - lag_us)
+
+    assert not pipe._stale(0, frame(0))
+    assert pipe._stale(0, frame(5_000_000))
+    time.sleep(1.05)
+    assert not pipe._stale(0, frame(5_000_000))  # a jump, not a backlog: the new lag is the usual one
+    assert not pipe._stale(0, frame(5_000_000))
+    assert pipe._stale(0, frame(5_050_000))

@@ -360,6 +360,7 @@ class Daemon:
                 await pipeline.close_sources()
                 pipeline.shutdown_executors()
             for remote in self._remotes:
+                remote.detach_loop()
                 await asyncio.to_thread(remote.close)
             for p in reversed(opened):
                 try:
@@ -483,7 +484,7 @@ def _pipeline_mode(processing: str) -> str:
     if processing == "inline":
         return "inline"
     if processing == "process":
-        return "thread"  # the worker thread only waits on the child's pipe: never on the loop
+        return "remote"  # the loop reads the child's pipe itself
     # "thread": label + solve on the loop while frames are cheap (no thread hop, no GIL hand-over),
     # in the worker thread while they are slow (booting a subject), so the loop stays responsive
     return "auto"

@@ -373,3 +373,28 @@ def test_live_calibration_saves_and_switches(tmp_path: Path) -> None:
     assert vsk.is_file() and f"calibrated Demo -> {vsk}" in out
     model = template.load(vsk)
     assert len(model.markers) == 39
+
+
+def test_processing_in_a_child_process_streams_and_stops() -> None:
+    """``pipeline.processing = "process"``: the loop reads the child's pipe itself; frames carry the
+    two hand-overs as stages, and SIGTERM still stops everything with status 0."""
+    d = DaemonProcess(env={"VSTSTREAM_PIPELINE_PROCESSING": "process"})
+    try:
+        d.wait_listening(timeout_s=120.0)
+
+        async def read() -> list[dict[str, object]]:
+            out: list[dict[str, object]] = []
+            async with connect(d.url, compression=None) as ws:
+                while len(out) < 20:
+                    m = orjson.loads(await asyncio.wait_for(ws.recv(), 30))
+                    if m["type"] == "frame":
+                        out.append(m)
+            return out
+
+        got = asyncio.run(asyncio.wait_for(read(), 120))
+    finally:
+        code, out = d.stop()
+    assert code == 0, out
+    frames = [int(m["frame"]) for m in got]  # type: ignore[call-overload]
+    assert frames == sorted(frames)
+    assert all({"dispatch", "return", "label", "solve", "total"} <= set(m["latency_us"]) for m in got)  # type: ignore[arg-type]

@@ -31,7 +31,7 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -58,13 +58,29 @@ PROCESS_CHANNEL_CAPACITY = 2
 #: ``processing`` modes of the pipeline: label + solve always in the route's worker thread; always
 #: on the event loop; or on the event loop while frames are cheap and in the worker while they are
 #: not ("auto").
-PROCESSING_MODES = ("auto", "thread", "inline")
+#: "remote": the processor is a ``RemoteProcessor`` (a child process) whose pipe the loop reads
+#: itself (``submit``), without a thread in between.
+PROCESSING_MODES = ("auto", "thread", "inline", "remote")
 #: "auto": a frame whose label + solve took longer than this (µs) sends the next ones to the worker
 #: thread, and one that took less in the worker brings them back to the loop. Tracking costs ~0.5 ms
 #: a frame here; booting a subject or searching for a lost one costs 2-100 ms, which on the loop
 #: would hold back every socket. On the loop a frame saves the two thread wake-ups (~0.15 ms at
 #: p50, ~0.6 ms at p99 measured at 240 Hz) and the GIL hand-overs.
 INLINE_BUDGET_US = 10_000
+
+
+#: A frame whose capture time is this much further behind the wall clock than the stream's usual
+#: lag (µs) is stale: the loop fell behind and frames queued up (in the socket buffer, where the
+#: latest-wins channel cannot see them). It is dropped unprocessed (counted), which costs ~30 µs
+#: instead of a label + solve, until the stream is fresh again.
+STALE_AFTER_US = 10_000
+#: How fast the usual lag may creep up (µs per frame): device clocks drift.
+LAG_DRIFT_US_PER_FRAME = 1
+#: Frames still stale after this long (µs) mean the capture clock jumped (a device restarted), not a
+#: backlog (skipping drains a full socket buffer in ~0.2 s): the new lag becomes the usual one.
+STALE_RESET_US = 1_000_000
+#: Loop iterations a stale frame waits for a newer one (a datagram takes two to reach the channel).
+STALE_LOOK_AHEAD_LOOPS = 3
 
 
 class Processor(Protocol):
@@ -155,6 +171,8 @@ def declare_metrics(reg: Registry) -> None:
                 "Frames labeled and solved on the event loop rather than in the worker thread.")
     reg.declare("vststream_frames_out_total", "counter", "Pose frames handed to the publishers.")
     reg.declare("vststream_dropped_total", "counter", "Frames dropped because a stage fell behind, per stage.")
+    reg.declare("vststream_stale_dropped_total", "counter",
+                "Frames dropped unprocessed because they arrived too far behind the stream (included in dropped).")
     reg.declare("vststream_corrupt_total", "counter", "Corrupt input counted by the sources, per source and kind.")
     reg.declare("vststream_source_restarts_total", "counter", "Times a source was reopened after failing or ending.")
     reg.declare("vststream_process_errors_total", "counter", "Frames the processor raised on (dropped).")
@@ -186,7 +204,7 @@ class Pipeline:
         #: processed next.
         self._executors = [
             ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"process{i}") for i in range(len(routes))
-        ] if processing != "inline" else []
+        ] if processing in ("auto", "thread") else []
         #: held while ``call_processors`` runs a method in a route's worker, so no frame is
         #: processed inline at the same time
         self._route_locks = [asyncio.Lock() for _ in routes]
@@ -211,11 +229,17 @@ class Pipeline:
         self.frames_processed = 0
         self.frames_inline = 0
         self.dropped_process = 0
+        #: of those, frames dropped unprocessed because they were stale (``STALE_AFTER_US``)
+        self.dropped_stale = 0
         self._stopping = asyncio.Event()
         self._readers: list[asyncio.Task[None]] = []
         self._awaiting_frame = [False] * len(self.slots)
         declare_metrics(metrics)
         self._stage_hists: dict[str, Histogram] = {}
+        #: per route, the smallest (wall clock − capture time) seen, drifting up slowly (µs)
+        self._lag_floor: list[int | None] = [None] * len(self.routes)
+        self._stale_since: list[int | None] = [None] * len(self.routes)
+        self.stale_after_us = STALE_AFTER_US
         self._fanout_hist = metrics.histogram("vststream_stage_latency_us", stage="fanout")
         metrics.add_collector(self._collect)
 
@@ -358,8 +382,48 @@ class Pipeline:
     async def _process(self, r_i: int) -> None:
         if self.processing == "inline":
             await self._process_inline(r_i)
+        elif self.processing == "remote":
+            await self._process_remote(r_i)
         else:
             await self._process_threaded(r_i, self._executors[r_i], auto=self.processing == "auto")
+
+    async def _skip_stale(self, r_i: int, frame: MarkerFrame, ch: LatestChannel[MarkerFrame]) -> bool:
+        """True when ``frame`` is stale and a newer one is there to take its place (the frame is
+        then dropped, counted). A stale frame that is the newest there is gets processed: the loop
+        runs a few times first, so frames waiting in the socket show up."""
+        if not self._stale(r_i, frame):
+            return False
+        for _ in range(STALE_LOOK_AHEAD_LOOPS):
+            if len(ch):
+                break
+            await asyncio.sleep(0)
+        if not len(ch):
+            return False
+        self.dropped_process += 1
+        self.dropped_stale += 1
+        return True
+
+    def _stale(self, r_i: int, frame: MarkerFrame) -> bool:
+        """True when ``frame`` is stale: see ``STALE_AFTER_US``."""
+        if frame.t_capture_us <= 0:
+            return False
+        now = now_us()
+        lag = now - frame.t_capture_us
+        floor = self._lag_floor[r_i]
+        floor = lag if floor is None else min(floor + LAG_DRIFT_US_PER_FRAME, lag)
+        self._lag_floor[r_i] = floor
+        if lag - floor <= self.stale_after_us:
+            self._stale_since[r_i] = None
+            return False
+        since = self._stale_since[r_i]
+        if since is None:
+            self._stale_since[r_i] = now
+        elif now - since > STALE_RESET_US:
+            log.info("route %d: capture times jumped by %.0f ms; following the new clock", r_i, (lag - floor) / 1000)
+            self._lag_floor[r_i] = lag
+            self._stale_since[r_i] = None
+            return False
+        return True
 
     async def _process_inline(self, r_i: int) -> None:
         """Label + solve on the event loop: no thread hop, no GIL hand-over; the loop runs the
@@ -371,6 +435,8 @@ class Pipeline:
                 frame = await ch.get()
             except ChannelClosed:
                 return
+            if await self._skip_stale(r_i, frame, ch):
+                continue
             t_start = now_us()
             try:
                 pose = proc.process(frame)
@@ -411,6 +477,8 @@ class Pipeline:
                         frame = await ch.get()
                     except ChannelClosed:
                         return
+                    if await self._skip_stale(r_i, frame, ch):
+                        continue
                     if inline and not lock.locked():
                         t_start = now_us()
                         try:
@@ -439,8 +507,54 @@ class Pipeline:
                     inline = t_end - t_start <= budget
                 if not inline:
                     nxt = ch.get_nowait()
+                    while nxt is not None and len(ch) and self._stale(r_i, nxt):
+                        self.dropped_process += 1
+                        self.dropped_stale += 1
+                        nxt = ch.get_nowait()
                     if nxt is not None:
                         pending = submit(nxt)
+                self._processed(frame, pose, t_submit, t_start, t_end, t_back)
+        finally:
+            if pending is not None:
+                pending[2].cancel()
+
+    async def _process_remote(self, r_i: int) -> None:
+        """Label + solve in a child process; the loop writes each frame to its pipe and reads the
+        answer when the pipe is readable. The next frame is sent before the current one is
+        published, so the child works while the loop fans out."""
+        ch = self._channels[r_i]
+        proc: Any = self.routes[r_i].processor
+        lock = self._route_locks[r_i]
+        pending: tuple[MarkerFrame, int, asyncio.Future[tuple[PoseFrame, int, int]]] | None = None
+        try:
+            while True:
+                if pending is None:
+                    try:
+                        frame = await ch.get()
+                    except ChannelClosed:
+                        return
+                    if await self._skip_stale(r_i, frame, ch):
+                        continue
+                    if lock.locked():  # a model swap is being sent: frames wait for it
+                        async with lock:
+                            pass
+                    pending = (frame, now_us(), proc.submit(frame))
+                frame, t_submit, fut = pending
+                pending = None
+                try:
+                    pose, t_start, t_end = await fut
+                except Exception:
+                    self._process_failed(frame)
+                    continue
+                t_back = now_us()
+                if not lock.locked():
+                    nxt = ch.get_nowait()
+                    while nxt is not None and len(ch) and self._stale(r_i, nxt):
+                        self.dropped_process += 1
+                        self.dropped_stale += 1
+                        nxt = ch.get_nowait()
+                    if nxt is not None:
+                        pending = (nxt, now_us(), proc.submit(nxt))
                 self._processed(frame, pose, t_submit, t_start, t_end, t_back)
         finally:
             if pending is not None:
@@ -455,7 +569,11 @@ class Pipeline:
             fn = getattr(r.processor, method, None)
             if fn is None:
                 continue
-            if self._executors:
+            afn = getattr(r.processor, "a" + method, None)
+            if self.processing == "remote" and afn is not None:
+                async with self._route_locks[i]:
+                    await afn(*args)
+            elif self._executors:
                 async with self._route_locks[i]:
                     await loop.run_in_executor(self._executors[i], fn, *args)
             else:
@@ -519,6 +637,7 @@ class Pipeline:
         m.set("vststream_frames_inline_total", self.frames_inline)
         m.set("vststream_frames_out_total", self.frames_out)
         m.set("vststream_dropped_total", self.dropped_process, stage="process")
+        m.set("vststream_stale_dropped_total", self.dropped_stale)
         for slot in self.slots:
             m.set("vststream_frames_in_total", slot.frames, source=slot.url)
         for slot in self.slots:

@@ -12,16 +12,19 @@ and plain records), so its tracking state lives there. An exception on one frame
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
+import gc
 import logging
 import multiprocessing as mp
 import threading
 import traceback
+from collections import deque
 from collections.abc import Callable
 from multiprocessing.connection import Connection
 from typing import Any
 
-from vststream.frames import MarkerFrame, PoseFrame
+from vststream.frames import MarkerFrame, PoseFrame, now_us
 from vststream.publishers.base import SubjectTopology
 
 log = logging.getLogger(__name__)
@@ -30,6 +33,8 @@ log = logging.getLogger(__name__)
 STOP_TIMEOUT_S = 0.5
 #: Seconds the child may take to start (imports, JIT warm-up) before its first answer.
 START_TIMEOUT_S = 120.0
+#: Young-generation threshold of the garbage collector in the child (Python's default is 700).
+CHILD_GC_GEN0_THRESHOLD = 10_000
 
 
 class ProcessorFailed(RuntimeError):
@@ -42,6 +47,13 @@ def _worker_main(conn: Connection, factory: Callable[..., Any], args: tuple[Any,
     except Exception:
         conn.send(("error", traceback.format_exc()))
         return
+    # what start-up built (imports, compiled kernels, the processor) is frozen out of the garbage
+    # collector, and young collections are made rarer: a full collection over a numba-sized heap
+    # is a pause of tens of ms in the middle of a frame (the daemon does the same)
+    gc.collect()
+    gc.freeze()
+    _, g1, g2 = gc.get_threshold()
+    gc.set_threshold(CHILD_GC_GEN0_THRESHOLD, g1, g2)
     conn.send(("ready", None))
     while True:
         try:
@@ -52,6 +64,10 @@ def _worker_main(conn: Connection, factory: Callable[..., Any], args: tuple[Any,
         try:
             if kind == "frame":
                 conn.send(("ok", proc.process(msg[1])))
+            elif kind == "frame_timed":  # the pipeline's asyncio path: also when process() ran
+                t0 = now_us()
+                pose = proc.process(msg[1])
+                conn.send(("ok", (pose, t0, now_us())))
             elif kind == "topology":
                 topo = getattr(proc, "topology", None)
                 conn.send(("ok", None if topo is None else list(topo())))
@@ -68,6 +84,11 @@ def _worker_main(conn: Connection, factory: Callable[..., Any], args: tuple[Any,
             conn.send(("error", traceback.format_exc()))
 
 
+def _log_restart_failure(fut: asyncio.Future[None]) -> None:
+    if not fut.cancelled() and fut.exception() is not None:
+        log.error("processing child could not be started again: %s", fut.exception())
+
+
 class RemoteProcessor:
     """A processor running in a spawned child process; one request at a time."""
 
@@ -80,6 +101,11 @@ class RemoteProcessor:
         self._conn: Connection | None = None
         self._topology: list[SubjectTopology] | None = None
         self.restarts = 0
+        #: asyncio side: the loop reading the pipe (None = not reading), the answers awaited in
+        #: order, and a restart running in a thread
+        self._reader_loop: asyncio.AbstractEventLoop | None = None
+        self._waiting: deque[asyncio.Future[Any]] = deque()
+        self._restarting: asyncio.Future[None] | None = None
         self._start()
 
     def _start(self) -> None:
@@ -99,6 +125,8 @@ class RemoteProcessor:
         self._proc, self._conn = proc, parent
 
     def _call(self, *msg: Any) -> Any:
+        if self._reader_loop is not None:
+            raise RuntimeError("RemoteProcessor: the event loop reads its pipe; use acall()")
         with self._lock:
             if self._conn is None:
                 self.restarts += 1
@@ -129,6 +157,96 @@ class RemoteProcessor:
     def replace_subject(self, name: str, skel: Any) -> None:
         self._call("replace", name, skel)
         self._topology = None
+
+    # -- the asyncio side (the pipeline's "remote" mode): the loop reads the pipe, no thread --------
+
+    def submit(self, frame: MarkerFrame) -> asyncio.Future[tuple[PoseFrame, int, int]]:
+        """Send ``frame`` to the child; the future gets (pose, process() start µs, end µs), or
+        ``ProcessorFailed``. Never blocks on the child: a dead child fails this frame and is
+        started again in a thread, for the frames after it."""
+        fut: asyncio.Future[tuple[PoseFrame, int, int]] = self._request("frame_timed", frame)
+        return fut
+
+    async def acall(self, *msg: Any) -> Any:
+        """Any request (``("replace", name, skeleton)``, ``("topology",)``), answered in order
+        with the frames."""
+        return await self._request(*msg)
+
+    async def areplace_subject(self, name: str, skel: Any) -> None:
+        await self.acall("replace", name, skel)
+        self._topology = None
+
+    def detach_loop(self) -> None:
+        """Stop reading the pipe from the loop (call on the loop before ``close``)."""
+        loop, self._reader_loop = self._reader_loop, None
+        if loop is not None and self._conn is not None:
+            with contextlib.suppress(Exception):
+                loop.remove_reader(self._conn.fileno())
+        while self._waiting:
+            fut = self._waiting.popleft()
+            if not fut.done():
+                fut.set_exception(ProcessorFailed("processing child detached"))
+
+    def _request(self, *msg: Any) -> asyncio.Future[Any]:
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future[Any] = loop.create_future()
+        conn = self._conn
+        if conn is None:
+            self._restart_in_thread(loop)
+            fut.set_exception(ProcessorFailed("processing child is restarting"))
+            return fut
+        if self._reader_loop is None:
+            loop.add_reader(conn.fileno(), self._on_readable)
+            self._reader_loop = loop
+        self._waiting.append(fut)
+        try:
+            conn.send(msg)  # a frame is a few KiB: the pipe takes it at once
+        except (OSError, BrokenPipeError) as exc:
+            self._lost(exc)
+        return fut
+
+    def _on_readable(self) -> None:
+        conn = self._conn
+        if conn is None:
+            return
+        try:
+            status, payload = conn.recv()
+        except (EOFError, OSError) as exc:
+            self._lost(exc)
+            return
+        if not self._waiting:
+            return
+        fut = self._waiting.popleft()
+        if fut.done():  # cancelled: its answer is skipped, the order is kept
+            return
+        if status == "ok":
+            fut.set_result(payload)
+        else:
+            fut.set_exception(ProcessorFailed(str(payload)))
+
+    def _lost(self, exc: BaseException) -> None:
+        """The child died: fail what is awaited, stop reading, reap it."""
+        loop, self._reader_loop = self._reader_loop, None
+        conn, self._conn = self._conn, None
+        if conn is not None:
+            if loop is not None:
+                with contextlib.suppress(Exception):
+                    loop.remove_reader(conn.fileno())
+            conn.close()
+        if self._proc is not None:
+            self._proc.join(0)
+        while self._waiting:
+            fut = self._waiting.popleft()
+            if not fut.done():
+                fut.set_exception(ProcessorFailed(f"processing child died: {exc}"))
+
+    def _restart_in_thread(self, loop: asyncio.AbstractEventLoop) -> None:
+        if self._restarting is not None and not self._restarting.done():
+            return
+        self.restarts += 1
+        log.warning("processing child is gone: starting it again")
+        self._restarting = loop.run_in_executor(None, self._start)
+        self._restarting.add_done_callback(_log_restart_failure)
 
     def close(self) -> None:
         with self._lock:

@@ -1,13 +1,15 @@
 """Labeling of the cadop-pyCGM static trials from unlabeled, shuffled clouds (``process --unlabeled``).
 
-Issue 4 asks for >= 99.5 % of visible markers correct on these trials; that is NOT reached. The
-figures pinned here are the ones the labeler reaches now (seed 0, every frame), so that a change
-that loses them fails. What is still missed or wrong (``process --report`` prints it per marker):
-the wrist pairs (WRA/WRB) and hands of most arms (the forearm's joint centre, set by a one-marker
-upper arm, is 20-50 mm off, so the shell search about it fails; and on Sample's right arm the
-model fits the two wrist markers better swapped than as the file labels them), the right arm of
-59993 (its elbow label sits on the shoulder's point from the boot on), the Robo thorax's CLAV
-(20-30 mm from the model's layout). The 59993 head, labeled back to front before, is checked.
+Issue 4 asks for >= 99.5 % of visible markers correct on these trials. RoboStatic reaches it. On
+59993 and Sample every marker is labeled as the file labels it except one wrist pair each
+(59993's left, Sample's right), which the labeler labels the other way round on every frame:
+59993's model places WRA and WRB symmetric about the forearm axis (+-32.7, 0, -207), so a half
+turn of the forearm exchanges them exactly and no fit can tell them apart; the labeler takes the
+labeling whose forearm is turned less from the joint prior's mean (``chains.py``,
+``Labeler._audit_swaps``). The file's labels of those two arms need the forearm turned 142-165
+degrees from the model's neutral, while the other arm of the same subject sits within 40 degrees
+(docs/labeling-real.md): those two pairs are pinned here as swapped, consistently, so that a change
+that flips them (or loses any other marker) shows.
 """
 
 from __future__ import annotations
@@ -21,18 +23,18 @@ from tests.conftest import shared_data
 from vststream.commands.process import load_models, read_c3d_input
 from vststream.labeling.processor import FrameProcessor
 
-# (model, trial, correct >= %, wrong <= %, markers that must be correct on >= 90 % of the frames)
+# (model, trial, correct >= %, wrong <= %, the wrist pair labeled the other way round, or None)
 CASES = [
-    ("59993_Frame_SM.vsk", "59993_Frame_Static.c3d", 76.0, 6.5, ("LFHD", "RFHD", "LBHD", "RBHD", "CLAV", "LSHO")),
-    ("RoboSM.vsk", "RoboStatic.c3d", 78.5, 3.0, ("STRN", "LSHO", "RSHO", "LELB", "RELB")),
-    ("Sample_SM.vsk", "Sample_Static.c3d", 76.5, 0.1, ("LFHD", "RFHD", "CLAV", "STRN", "RSHO", "RELB")),
+    ("59993_Frame_SM.vsk", "59993_Frame_Static.c3d", 94.0, 6.0, ("LWRA", "LWRB")),
+    ("RoboSM.vsk", "RoboStatic.c3d", 99.5, 0.1, None),
+    ("Sample_SM.vsk", "Sample_Static.c3d", 94.0, 6.0, ("RWRA", "RWRB")),
 ]
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize(("vsk", "c3d", "min_correct", "max_wrong", "must"), CASES, ids=[c[1] for c in CASES])
+@pytest.mark.parametrize(("vsk", "c3d", "min_correct", "max_wrong", "swapped"), CASES, ids=[c[1] for c in CASES])
 def test_static_trial_unlabeled(vsk: str, c3d: str, min_correct: float, max_wrong: float,
-                                must: tuple[str, ...]) -> None:
+                                swapped: tuple[str, str] | None) -> None:
     model = shared_data(f"vst/cadop-pyCGM/{vsk}")
     trial = shared_data(f"c3d/cadop-pyCGM/{c3d}")
     subjects = load_models([str(model)])
@@ -44,6 +46,8 @@ def test_static_trial_unlabeled(vsk: str, c3d: str, min_correct: float, max_wron
     correct = np.zeros(m, dtype=np.int64)
     wrong = np.zeros(m, dtype=np.int64)
     visible = np.zeros(m, dtype=np.int64)
+    pair = [skel.marker_names.index(n) for n in swapped] if swapped else []
+    exchanged = 0
     for mf, truth in zip(inp.frames, inp.truth, strict=True):
         proc.process(mf)
         got = proc.last_labels[0]
@@ -54,11 +58,20 @@ def test_static_trial_unlabeled(vsk: str, c3d: str, min_correct: float, max_wron
         visible += vis
         correct += vis & (got == want)
         wrong += vis & (got >= 0) & (got != want)
+        if pair:
+            a, b = pair
+            exchanged += int(want[a] >= 0 and want[b] >= 0 and got[a] == want[b] and got[b] == want[a])
     n_vis = int(visible.sum())
     pct_correct = 100.0 * int(correct.sum()) / n_vis
     pct_wrong = 100.0 * int(wrong.sum()) / n_vis
     assert pct_correct >= min_correct, f"{c3d}: {pct_correct:.2f} % correct"
     assert pct_wrong <= max_wrong, f"{c3d}: {pct_wrong:.2f} % wrong"
-    for name in must:
-        k = skel.marker_names.index(name)
-        assert correct[k] >= 0.9 * visible[k], f"{c3d}: {name} correct on {correct[k]} of {visible[k]} frames"
+    # every other marker: correct on >= 97 % of the frames it is visible in (the first frames after
+    # the boot and the chain searches that place the arms are the rest)
+    for k, name in enumerate(skel.marker_names):
+        if k in pair:
+            continue
+        assert correct[k] >= 0.97 * visible[k], f"{c3d}: {name} correct on {correct[k]} of {visible[k]} frames"
+    if pair:
+        # the ambiguous pair is labeled the other way round, and consistently so (never half of it)
+        assert exchanged >= 0.97 * min(visible[pair[0]], visible[pair[1]]), f"{c3d}: {swapped} exchanged {exchanged}"

@@ -48,6 +48,7 @@ import numpy.typing as npt
 from vststream.kinematics.tree import Skeleton
 from vststream.labeling.assign import CHI2_3_999, assign
 from vststream.labeling.boot import BootConfig, SolverLike, boot, free_root
+from vststream.labeling.chains import ChainConfig, group_parents, prior_dofs, score_labels, search_chain
 from vststream.labeling.kernels import nb_rigid_consistency, nb_round2_sigma, nb_tight_sigma, nb_update_state
 from vststream.labeling.predict import Predictor, prediction_sigma
 from vststream.labeling.reacquire import cluster_match, mirrored, rigid_groups, search_segment
@@ -122,6 +123,21 @@ class LabelerConfig:
     iterations_round2: int = 2
     alpha: float = 0.7
     boot: BootConfig = field(default_factory=BootConfig)
+    #: a lost chain of groups (an arm) is searched every this many frames (staggered): ``chains.py``.
+    chain_every: int = 12
+    #: for this many frames after a boot, audits, searches and flip checks run every frame.
+    eager_frames: int = 12
+    #: a chain's search result replaces its labels when it scores this much better (mm², chains.py).
+    chain_margin_mm2: float = 200.0
+    #: the residual a chain marker tracked for chain_history_frames may keep: this factor times its
+    #: residual RMS history, at least chain_floor_mm, at most ChainConfig.miss_mm (else miss_mm).
+    chain_rms_factor: float = 5.0
+    chain_floor_mm: float = 10.0
+    #: frames a marker must have been labeled (since the boot) for its history to count.
+    chain_history_frames: int = 60
+    #: symmetric marker pairs (``_audit_swaps``) are re-scored every this many frames (staggered).
+    swap_audit_every: int = 24
+    chain: ChainConfig = field(default_factory=ChainConfig)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -178,6 +194,17 @@ class _Track:
     #: (S,) segments whose pose was fitted to a label found wrong (a robbed lone label): the
     #: prediction returns them to the reference pose rather than holding the wrong one
     pose_doubt: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    group_parent: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (G,) chains.py
+    #: marker pairs of one rigid group whose exchange keeps the group's distances, with the
+    #: segments whose joint prior scores them (the group's and its parent's): ``_audit_swaps``
+    swap_pairs: list[tuple[int, int, IntArray]] = field(default_factory=list)
+    swap_due: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (P,) audit at once
+    subtree_dofs: list[IntArray] = field(default_factory=list)  # (S,) DOFs of each segment and its descendants
+    seen_frames: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (M,) frames labeled since the boot
+    vouched: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (M,) placed by a chain search
+    jumped: bool = False  # a chain search re-posed a limb this frame (the predictor restarts)
+    eager_until: int = 0  # audits and searches run every frame until this frame (right after a boot)
+    chain_next: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (G,) next chain search
     q_zero: FloatArray = field(default_factory=lambda: np.zeros(0))  # (D,) the reference joint state
 
 
@@ -186,6 +213,47 @@ def _base_sigma(skel: Skeleton, floor: float) -> FloatArray:
     tr = np.where(np.isfinite(tr) & (tr > 0), tr, 1.0)
     # Vicon COVARIANCE entries are often normalised (1 = default); treat them as mm² over the floor.
     out: FloatArray = np.maximum(np.sqrt(tr), floor)
+    return out
+
+
+def _subtree_dofs(skel: Skeleton) -> list[IntArray]:
+    out: list[IntArray] = []
+    for s in range(skel.n_segments):
+        segs = [s]
+        k = 0
+        while k < len(segs):
+            segs.extend(int(c) for c in np.flatnonzero(skel.parent == segs[k]))
+            k += 1
+        d = [np.arange(int(skel.dof_start[x]), int(skel.dof_start[x]) + int(skel.dof_count[x])) for x in segs]
+        out.append(np.concatenate(d).astype(np.int64) if d else np.zeros(0, dtype=np.int64))
+    return out
+
+
+def _swap_pairs(skel: Skeleton, groups: list[tuple[int, IntArray]], ref: FloatArray,
+                tol_mm: float) -> list[tuple[int, int, IntArray]]:
+    """Marker pairs (a, b) of one rigid group that a half turn about an axis through the group's
+    joint centre could exchange: equally far from the centre, equally far from every other marker
+    of the group."""
+    from vststream.kinematics.forward import forward
+
+    centres = forward(skel, skel.zero_state()).joint2world_t[0]
+    out: list[tuple[int, int, IntArray]] = []
+    for s, gm in groups:
+        c = centres[s]
+        for x in range(gm.size):
+            for y in range(x + 1, gm.size):
+                a, b = int(gm[x]), int(gm[y])
+                if abs(float(np.linalg.norm(ref[a] - c)) - float(np.linalg.norm(ref[b] - c))) > tol_mm:
+                    continue
+                others = [int(o) for o in gm if o not in (a, b)]
+                if others:
+                    da = np.linalg.norm(ref[others] - ref[a], axis=1)
+                    db = np.linalg.norm(ref[others] - ref[b], axis=1)
+                    if float(np.abs(da - db).max()) > tol_mm:
+                        continue
+                p = int(skel.parent[s])
+                segs = np.array([s] + ([p] if p >= 0 else []), dtype=np.int64)
+                out.append((a, b, segs))
     return out
 
 
@@ -216,8 +284,11 @@ class Labeler:
             "rigid_drops": 0,
             "audit_relabels": 0,
             "lone_labels_taken": 0,
+            "chain_searches_found": 0,
+            "swaps_fixed": 0,
         }
         self._frame_index = 0
+        self._chain_ns = 0  # fit time inside this frame's chain searches (counted as solve time)
         self._last_frame: int | None = None
 
     # -- subjects -------------------------------------------------------------------------
@@ -272,6 +343,13 @@ class Labeler:
             has_markers=seg_mask.any(axis=1),
             groups=groups,
             group_mask=group_mask,
+            group_parent=group_parents(skel, groups),
+            chain_next=np.zeros(len(groups), dtype=np.int64),
+            seen_frames=np.zeros(m, dtype=np.int64),
+            vouched=np.zeros(m, dtype=bool),
+            swap_pairs=_swap_pairs(skel, groups, ref, self.config.rigid_tol_mm),
+            subtree_dofs=_subtree_dofs(skel),
+            swap_due=np.zeros(len(_swap_pairs(skel, groups, ref, self.config.rigid_tol_mm)), dtype=bool),
             group_start=np.cumsum([0] + [gm.size for _, gm in groups]).astype(np.int64),
             group_members=np.concatenate([gm for _, gm in groups] + [np.zeros(0, dtype=np.int64)]).astype(np.int64),
             dof_segment=np.repeat(np.arange(skel.n_segments), skel.dof_count).astype(np.int64),
@@ -302,6 +380,7 @@ class Labeler:
         """Label one frame. points: (N, 3) mm; forced: per subject (M,) point index from ids, -1 none."""
         t0 = time.perf_counter_ns()
         solve_ns = 0
+        self._chain_ns = 0
         cfg = self.config
         n = points.shape[0]
         gap = self._gap(frame)
@@ -359,7 +438,7 @@ class Labeler:
             sig_rows = np.concatenate(
                 [
                     prediction_sigma(
-                        self.tracks[i].base_sigma[m], np.minimum(self.tracks[i].miss[m], 10**4) * gap,
+                        self._round1_base(self.tracks[i], m), np.minimum(self.tracks[i].miss[m], 10**4) * gap,
                         sigma_pred_mm=cfg.sigma_pred_mm * rate_scale * gap,
                         growth_mm=cfg.sigma_growth_mm * rate_scale, cap_mm=cfg.sigma_cap_mm,
                     )
@@ -440,6 +519,7 @@ class Labeler:
         # ---- segment re-acquisition: groups lost at the start of the frame are searched about their
         # joint centres (pose-independent, rigid); round-2 labels stand only when the search finds nothing
         flipped: set[int] = set()  # tracks whose Free child was turned round: fit 2 runs long
+        chain_q: dict[int, FloatArray] = {}  # tracks whose lost chain was found: fit 2 starts from its fit
         if tracked and n:
             taken = claimed2.copy()
             for i in tracked:
@@ -451,6 +531,11 @@ class Labeler:
                     if self._check_free_flips(self.tracks[i], labels[i], fits1[i], points, taken):
                         flipped.add(i)
                 self._search_lost_segments(self.tracks[i], labels[i], fits1[i], points, taken)
+                q_chain = self._search_lost_chains(self.tracks[i], labels[i], fits1[i], points, taken)
+                if q_chain is None:
+                    q_chain = self._audit_swaps(self.tracks[i], labels[i], fits1[i], points)
+                if q_chain is not None:
+                    chain_q[i] = q_chain
         # ---- rigidity: labels on one rigid body must keep their model distances (catches swaps)
         for i in tracked:
             self._rigid_consistency(self.tracks[i], labels[i], points)
@@ -460,6 +545,8 @@ class Labeler:
             t = self.tracks[i]
             lab = labels[i]
             q_ref = np.asarray(fits1[i].q)
+            if i in chain_q:
+                q_ref = chain_q[i]  # the arm found by the chain search is posed there, not at fit 1
             if np.array_equal(lab, used1[i]) and (forced_l[i] is None):
                 fit = fits1[i]  # round 2 changed nothing: the first fit stands
             else:
@@ -533,10 +620,21 @@ class Labeler:
         results = tuple(
             SubjectResult(labels=labels[i], fit=t.fit, tracking=t.status == TRACKING) for i, t in enumerate(self.tracks)
         )
+        solve_ns += self._chain_ns
         total = time.perf_counter_ns() - t0
         return LabelResult(subjects=results, claimed=claimed & valid, label_ns=max(total - solve_ns, 0), solve_ns=solve_ns)
 
     # -- helpers --------------------------------------------------------------------------
+    def _round1_base(self, t: _Track, m: IntArray) -> FloatArray:
+        """Round-1 noise sigma of markers m: the marker's own; for a marker a chain search placed
+        (``vouched``, until it is next unlabeled) widened by twice the part of its residual history
+        above the tight floor: a model marker 30 mm off its subject's marker keeps its label through
+        round 1 instead of being dropped and pulling its segment away. Not for every marker: a
+        wrong label's residual history would widen its own gate and keep it."""
+        excess = np.where(t.vouched[m], np.maximum(t.resid_ms[m] - self.config.sigma_tight_mm**2, 0.0), 0.0)
+        out: FloatArray = np.sqrt(t.base_sigma[m] ** 2 + 4.0 * excess)
+        return out
+
     def _tight_sigma(self, t: _Track, m: IntArray) -> FloatArray:
         cfg = self.config
         return nb_tight_sigma(np.ascontiguousarray(m, dtype=np.int64), t.base_sigma, t.resid_ms, float(t.rms_ema),
@@ -567,7 +665,10 @@ class Labeler:
                 abs(float(np.linalg.norm(p - points[lab[o]])) - float(np.linalg.norm(loc[mk] - loc[o])))
                 for o in others
             ]
-            if float(np.median(errs)) > cfg.rigid_tol_mm:
+            # a segment whose labeled markers already sit X mm off the model (an uncalibrated
+            # thorax) tolerates distance errors of that size in a marker coming back
+            tol = max(cfg.rigid_tol_mm, 3.0 * float(np.sqrt(np.median(t.resid_ms[others]))))
+            if float(np.median(errs)) > tol:
                 lab[mk] = -1
 
     def _search_free_children(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray, taken: BoolArray) -> None:
@@ -579,8 +680,9 @@ class Labeler:
             had = lab[sm].copy()
             n_had = int((had >= 0).sum())
             lost = n_had == 0 and int(t.miss[sm].min()) >= cfg.reacq_after_frames
-            audit = 0 < n_had < sm.size and (self._frame_index + g) % max(cfg.audit_frames, 1) == 0
-            if not (lost and (self._frame_index + g) % max(cfg.long_lost_every, 1) == 0) and not audit:
+            eager = self._frame_index < t.eager_until
+            audit = 0 < n_had < sm.size and (eager or (self._frame_index + g) % max(cfg.audit_frames, 1) == 0)
+            if not (lost and (eager or (self._frame_index + g) % max(cfg.long_lost_every, 1) == 0)) and not audit:
                 continue
             avail = ~taken
             avail[had[had >= 0]] = True
@@ -625,7 +727,7 @@ class Labeler:
         changed = False
         seg_R = np.asarray(fit.seg2world_R, dtype=np.float64)
         for g, (c, sm) in enumerate(t.free_children):
-            if (self._frame_index + g) % max(cfg.free_flip_every, 1) != 0:
+            if self._frame_index >= t.eager_until and (self._frame_index + g) % max(cfg.free_flip_every, 1) != 0:
                 continue
             had = lab[sm].copy()
             n_had = int((had >= 0).sum())
@@ -670,6 +772,9 @@ class Labeler:
         stagger = (self._frame_index + np.arange(len(t.groups))) % max(cfg.long_lost_every, 1) == 0
         lost &= (gmin < cfg.long_lost_frames) | stagger
         due = (self._frame_index + np.arange(len(t.groups))) % max(cfg.audit_frames, 1) == 0
+        if self._frame_index < t.eager_until:
+            stagger[:] = True  # right after a boot every check runs every frame
+            due[:] = True
         audit = (n_lab > 0) & (n_lab < size) & (size >= 2) & due
         # three or more labels with every distance right can still be a mirror image of the group
         # (two wrist markers swapped): such a group is audited too, with the same stagger
@@ -733,6 +838,153 @@ class Labeler:
             taken[found[found >= 0]] = True
             self.stats["segment_searches_found"] += 1
 
+    def _search_lost_chains(
+        self, t: _Track, lab: IntArray, fit: Any, points: FloatArray, taken: BoolArray
+    ) -> FloatArray | None:
+        """Re-label a limb chain below a lost group (``chains.py``). A rigid group whose markers have
+        all been unseen for ``reacq_after_frames``, under a parent group that is seen (or a seen Free
+        body), is the top of a chain: it and every group below it. One chain per frame, each every
+        ``chain_every`` frames (right after a boot, at once), only when free points lie within its
+        reach. The chain's current labels compete (a finger on a wrist marker's point, an elbow booted
+        on the shoulder's point); the search's labeling replaces them when it scores better by
+        ``chain_margin_mm2``. The residual a marker may keep (``ChainConfig.miss_mm``, ``accept_mm``)
+        scales with the subject's fit RMS (``chain_rms_factor``): a simulated subject fitting to 1 mm
+        takes no point 30 mm off, a real one whose file is 20–40 mm off its body has to. Found markers
+        start with their found residual as their residual history, so that they keep their labels.
+        Returns the joint state of the accepted fit (fit 2 starts there) or None."""
+        cfg = self.config
+        if not t.groups or cfg.chain_every <= 0:
+            return None
+        skel = t.skel
+        n_lab = (t.group_mask & (lab >= 0)[None, :]).sum(axis=1)
+        gmin = np.where(t.group_mask, t.miss[None, :], 10**9).min(axis=1)
+        lost = (n_lab == 0) & (gmin >= cfg.reacq_after_frames)
+        if not lost.any():
+            return None
+        labeled_seg = np.bincount(skel.marker_segment[lab >= 0], minlength=skel.n_segments) > 0
+        for g in np.flatnonzero(lost).tolist():
+            if self._frame_index < int(t.chain_next[g]):
+                continue
+            pg = int(t.group_parent[g])
+            if pg >= 0 and n_lab[pg] == 0:
+                continue  # not the top of its chain, or hanging on an unseen parent
+            root_seg = t.groups[g][0]
+            if pg < 0:
+                a = int(skel.parent[root_seg])
+                while a >= 0 and not labeled_seg[a] and int(skel.joint_type[a]) != 6:
+                    a = int(skel.parent[a])
+                if a < 0 or not labeled_seg[a]:
+                    continue  # the anchor is not seen: nothing to hang the chain on
+            chain = [g]
+            k = 0
+            while k < len(chain):
+                chain.extend(int(c) for c in np.flatnonzero(t.group_parent == chain[k]))
+                k += 1
+            cm = np.concatenate([t.groups[c][1] for c in chain]).astype(np.int64)
+            seg_R = np.asarray(fit.seg2world_R, dtype=np.float64)
+            seg_t = np.asarray(fit.seg2world_t, dtype=np.float64)
+            pa = int(skel.parent[root_seg])
+            centre = seg_t[pa] + seg_R[pa] @ skel.pre_t[root_seg] if pa >= 0 else skel.pre_t[root_seg].copy()
+            model = np.asarray(fit.model_markers, dtype=np.float64)[cm]
+            reach = float(np.linalg.norm(model - centre, axis=1).max()) * 1.5 + cfg.chain.shell_mm
+            if not (~taken & (np.linalg.norm(points - centre, axis=1) < reach)).any():
+                continue  # no free point the chain could take
+            # one search per frame; this chain again in chain_every frames (right after a boot, at once)
+            t.chain_next[g] = self._frame_index + cfg.chain_every
+            held = lab[cm][lab[cm] >= 0]
+            avail = ~taken
+            avail[held] = True
+            # a marker tracked for a while keeps what its own residual history allows; one (nearly)
+            # never labeled since the boot (an arm the boot could not pose) may sit as far off as
+            # ChainConfig.miss_mm
+            # ... and how far that may be follows what the subject's tracked markers show: their
+            # residual RMS (90th percentile) times chain_rms_factor (a simulated subject: the floor)
+            tracked_m = t.seen_frames >= cfg.chain_history_frames
+            rms_m = np.sqrt(t.resid_ms)
+            model_err = float(np.percentile(rms_m[tracked_m], 90)) if tracked_m.any() else cfg.chain.miss_mm
+            unseen_mm = float(np.clip(cfg.chain_rms_factor * model_err, cfg.chain_floor_mm, cfg.chain.miss_mm))
+            miss_mm = np.where(tracked_m, np.clip(cfg.chain_rms_factor * rms_m, cfg.chain_floor_mm, cfg.chain.miss_mm),
+                               unseen_mm)
+            ts = time.perf_counter_ns()
+
+            def fit_fn(lab2: IntArray, q0: FloatArray) -> Any:
+                return self._fit_labels(t, lab2, points, q0, cfg.chain.iterations)
+
+            q_now = np.asarray(fit.q, dtype=np.float64)
+            current = fit_fn(lab, q_now)
+            cur_score = score_labels(current, lab, cm, cfg.chain, None, miss_mm)
+            lab0 = lab.copy()
+            lab0[cm] = -1
+            base = fit_fn(lab0, q_now)
+            found = search_chain(skel, t.groups, chain, lab0, points, avail, fit_fn, base, cfg.chain, miss_mm,
+                                 t.group_parent)
+            self._chain_ns += time.perf_counter_ns() - ts
+            if found is None:
+                return None
+            new_lab, new_fit, score = found
+            if score > cur_score - cfg.chain_margin_mm2 or np.array_equal(new_lab[cm], lab[cm]):
+                return None
+            cur_res = np.asarray(current.residuals, dtype=np.float64)
+            dropped = cm[(lab[cm] >= 0) & (new_lab[cm] < 0) & ~np.isin(lab[cm], new_lab[cm])]
+            if (np.nan_to_num(cur_res[dropped], nan=np.inf) <= miss_mm[dropped]).any():
+                return None  # it would drop a label that fits: a search may re-label, never just unlabel
+            # every labeled marker, not just the chain's: the new pose moves its parents' markers too
+            # (an elbow that fitted the old forearm pose sits 30 mm off the new one)
+            mk = np.flatnonzero(new_lab >= 0)
+            res = np.asarray(new_fit.residuals, dtype=np.float64)[mk]
+            t.resid_ms[mk] = np.maximum(t.resid_ms[mk], np.minimum(np.nan_to_num(res) ** 2, 400.0))
+            t.vouched[mk] = True
+            taken[held] = False
+            lab[:] = new_lab
+            taken[lab[cm][lab[cm] >= 0]] = True
+            self.stats["chain_searches_found"] += 1
+            t.jumped = True
+            for k, (a, b, _) in enumerate(t.swap_pairs):
+                if a in cm or b in cm:
+                    t.swap_due[k] = True  # the pair the search placed is audited in the next frames
+            return np.asarray(new_fit.q, dtype=np.float64)
+        return None
+
+    def _audit_swaps(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray) -> FloatArray | None:
+        """Two markers of one rigid group whose exchange keeps every distance of the group (a wrist
+        pair placed symmetric about the forearm) cannot be told apart by the gates, the rigidity
+        test or the residuals: a half turn of the segment swaps them. While both are labeled, every
+        ``swap_audit_every`` frames (staggered) the exchanged labeling is fitted and scored like a
+        chain hypothesis (``chains.score_labels``: residuals plus the joint prior); it replaces the
+        current one when it scores better by ``chain_margin_mm2``. One pair per frame."""
+        cfg = self.config
+        if not t.swap_pairs or cfg.swap_audit_every <= 0:
+            return None
+        for k, (a, b, segs) in enumerate(t.swap_pairs):
+            due = (self._frame_index + 5 * k) % cfg.swap_audit_every == 0 or t.swap_due[k]
+            if not due or lab[a] < 0 or lab[b] < 0:
+                continue
+            t.swap_due[k] = False
+            ts = time.perf_counter_ns()
+            q_now = np.asarray(fit.q, dtype=np.float64)
+            prior = prior_dofs(t.skel, segs)
+            mk = np.array([a, b], dtype=np.int64)
+            it = cfg.chain.iterations
+            # both labelings are fitted from the segment (and what hangs on it) at its reference
+            # state: from the current pose the other one would need a half turn the fit cannot make
+            q0 = q_now.copy()
+            sub = t.subtree_dofs[int(segs[0])]
+            q0[sub] = t.q_zero[sub]
+            cur = self._fit_labels(t, lab, points, q0, it)
+            lab2 = lab.copy()
+            lab2[a], lab2[b] = lab[b], lab[a]
+            alt = self._fit_labels(t, lab2, points, q0, it)
+            s_cur = score_labels(cur, lab, mk, cfg.chain, prior)
+            s_alt = score_labels(alt, lab2, mk, cfg.chain, prior)
+            self._chain_ns += time.perf_counter_ns() - ts
+            if s_alt < s_cur - cfg.chain_margin_mm2:
+                lab[a], lab[b] = lab2[a], lab2[b]
+                self.stats["swaps_fixed"] += 1
+                t.jumped = True
+                return np.asarray(alt.q, dtype=np.float64)
+            return None
+        return None
+
     def _lone_labels(self, t: _Track, lab: IntArray, *, exclude: int) -> IntArray:
         """Markers that are the only labeled one of their rigid group (group ``exclude`` left out):
         labels no rigid distance confirms (a one-marker group's label never has one)."""
@@ -761,6 +1013,8 @@ class Labeler:
         # reacq_after_frames, or dropped on residuals), residual statistics, miss counters, and the
         # segments with no labeled marker of their own (no measured velocity: held, not extrapolated)
         res = np.asarray(fit.residuals, dtype=np.float64)
+        t.seen_frames += lab >= 0
+        t.vouched &= lab >= 0
         frozen_dofs = np.empty(t.skel.n_dof, dtype=np.bool_)
         frozen_markers = np.empty(t.skel.n_markers, dtype=np.bool_)
         n_back, rms = nb_update_state(
@@ -787,7 +1041,12 @@ class Labeler:
                 q[dofs] = t.q_zero[dofs]
                 x = np.asarray(forward(t.skel, q).markers[0], dtype=np.float64)
             t.pose_doubt[:] = False
-            t.predictor.update(q, x, gap=gap, frozen_dofs=frozen_dofs, frozen_markers=frozen_markers)
+            if t.jumped:
+                # a chain search moved a limb in one frame: that is no velocity to extrapolate
+                t.predictor.reset(q, x)
+                t.jumped = False
+            else:
+                t.predictor.update(q, x, gap=gap, frozen_dofs=frozen_dofs, frozen_markers=frozen_markers)
             t.fit = fit
 
     def _try_boot(
@@ -863,6 +1122,10 @@ class Labeler:
         t.miss[:] = np.where(lm, 0, 10**6)
         t.seg_lost[:] = False
         t.pose_doubt[:] = False
+        t.chain_next[:] = 0  # every incomplete limb chain is searched in the next frames
+        t.seen_frames[:] = lm
+        t.vouched[:] = False
+        t.eager_until = self._frame_index + self.config.eager_frames
         t.predictor.reset(np.asarray(fit.q, dtype=np.float64), np.asarray(fit.model_markers, dtype=np.float64))
         rms = float(fit.rms_mm)
         t.rms_ema = min(rms, 20.0) if np.isfinite(rms) else 0.0

@@ -284,6 +284,7 @@ class Labeler:
             "rigid_drops": 0,
             "audit_relabels": 0,
             "lone_labels_taken": 0,
+            "chain_searches": 0,
             "chain_searches_found": 0,
             "swaps_fixed": 0,
         }
@@ -891,6 +892,7 @@ class Labeler:
                 continue  # no free point the chain could take
             # one search per frame; this chain again in chain_every frames (right after a boot, at once)
             t.chain_next[g] = self._frame_index + cfg.chain_every
+            self.stats["chain_searches"] += 1
             held = lab[cm][lab[cm] >= 0]
             avail = ~taken
             avail[held] = True

@@ -368,6 +368,7 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
         "load_avg_1m": round(os.getloadavg()[0], 2),
         "emitted": n_frames, "received_by_daemon": int(sent_in), "published": int(published),
         "process_drops": int(d('vststream_dropped_total{stage="process"}')),
+        "stale_drops": int(d("vststream_stale_dropped_total")),
         "worst_client_frames": worst,
         "worst_client_pct_of_emitted": round(100.0 * worst / n_frames, 3) if n_frames else 0.0,
         "ws_client_drops": int(d("vststream_ws_client_dropped_total")),

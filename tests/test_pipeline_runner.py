@@ -269,13 +269,13 @@ class LaggingSource(ListSource):
 
 async def test_stale_frames_are_dropped_unprocessed_and_a_clock_jump_is_followed() -> None:
     for mode in ("auto", "inline"):
-        # frames 20..29 come at once, 50 ms late (they waited in a socket buffer): each one with a
+        # frames 20..29 come at once, 100 ms late (they waited in a socket buffer): each one with a
         # newer one behind it is dropped unprocessed, counted; 29, the newest, is processed
         out = Collect()
         reg = Registry()
         pipe = Pipeline(
             sources=[SourceSlot(url="list://a", factory=lambda: LaggingSource(
-                40, lambda i: 50_000 if 20 <= i < 30 else 0, lambda i: 0 if 20 < i < 30 else 0.003))],
+                40, lambda i: 100_000 if 20 <= i < 30 else 0, lambda i: 0 if 20 < i < 30 else 0.003))],
             routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))], publishers=[out], metrics=reg,
             restart_sources=False, processing=mode,
         )
@@ -314,4 +314,4 @@ def test_a_capture_clock_that_jumped_is_followed_after_a_second() -> None:
     time.sleep(1.05)
     assert not pipe._stale(0, frame(5_000_000))  # a jump, not a backlog: the new lag is the usual one
     assert not pipe._stale(0, frame(5_000_000))
-    assert pipe._stale(0, frame(5_050_000))
+    assert pipe._stale(0, frame(5_100_000))

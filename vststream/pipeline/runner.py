@@ -71,9 +71,12 @@ INLINE_BUDGET_US = 10_000
 
 #: A frame whose capture time is this much further behind the wall clock than the stream's usual
 #: lag (µs) is stale: the loop fell behind and frames queued up (in the socket buffer, where the
-#: latest-wins channel cannot see them). It is dropped unprocessed (counted), which costs ~30 µs
-#: instead of a label + solve, until the stream is fresh again.
-STALE_AFTER_US = 10_000
+#: latest-wins channel cannot see them). It is dropped unprocessed (counted) when a newer one waits,
+#: which costs ~30 µs instead of a label + solve, until the stream is fresh again. Measured at
+#: 1000 Hz on the loaded 2-core machine: 10 ms also dropped the catch-up bursts of a sender that was
+#: itself descheduled (a third of the frames); 50 ms bounds a backlog (it had grown to 2-3 s) and
+#: leaves a late sender's bursts alone.
+STALE_AFTER_US = 50_000
 #: How fast the usual lag may creep up (µs per frame): device clocks drift.
 LAG_DRIFT_US_PER_FRAME = 1
 #: Frames still stale after this long (µs) mean the capture clock jumped (a device restarted), not a

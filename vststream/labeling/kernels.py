@@ -435,3 +435,33 @@ def nb_group_selection(
             sel[n_sel] = g
             n_sel += 1
     return sel[:n_sel].copy(), lost, n_lab
+
+
+@njit
+def nb_chain_due(
+    lab: IntArray, miss: IntArray, seen_frames: IntArray, reacq_after_frames: int, history_frames: int,
+    lost_frames: float,
+) -> bool:  # pragma: no cover - compiled
+    """``Labeler._search_lost_chains``'s first test: is some marker unlabeled, unseen for
+    reacq_after_frames, and either never tracked for history_frames or lost for lost_frames?"""
+    for k in range(lab.shape[0]):
+        if lab[k] < 0 and miss[k] >= reacq_after_frames and (seen_frames[k] < history_frames or miss[k] >= lost_frames):
+            return True
+    return False
+
+
+@njit
+def nb_swap_due(
+    lab: IntArray, miss: IntArray, pair_a: IntArray, pair_b: IntArray, due: BoolArray, frame_index: int, every: int,
+) -> int:  # pragma: no cover - compiled
+    """``Labeler._audit_swaps``: the first pair k (both labeled) due for its audit (periodically,
+    staggered by 5 frames per pair; flagged in ``due``; or both back after a miss: one marker coming
+    back next to its tracked partner cannot take the partner's point), or −1."""
+    for k in range(pair_a.shape[0]):
+        a = pair_a[k]
+        b = pair_b[k]
+        if lab[a] < 0 or lab[b] < 0:
+            continue
+        if (frame_index + 5 * k) % every == 0 or due[k] or (miss[a] > 0 and miss[b] > 0):
+            return k
+    return -1

@@ -48,8 +48,22 @@ import numpy.typing as npt
 from vststream.kinematics.tree import Skeleton
 from vststream.labeling.assign import CHI2_3_999, assign
 from vststream.labeling.boot import BootConfig, SolverLike, boot, free_root
-from vststream.labeling.chains import ChainConfig, group_parents, prior_dofs, score_labels, search_chain
-from vststream.labeling.kernels import nb_rigid_consistency, nb_round2_sigma, nb_tight_sigma, nb_update_state
+from vststream.labeling.chains import (
+    ChainConfig,
+    group_parents,
+    prior_cost,
+    prior_dofs,
+    score_labels,
+    search_chain,
+)
+from vststream.labeling.kernels import (
+    nb_chain_due,
+    nb_rigid_consistency,
+    nb_round2_sigma,
+    nb_swap_due,
+    nb_tight_sigma,
+    nb_update_state,
+)
 from vststream.labeling.predict import Predictor, prediction_sigma
 from vststream.labeling.reacquire import cluster_match, mirrored, rigid_groups, search_segment
 
@@ -135,8 +149,15 @@ class LabelerConfig:
     chain_floor_mm: float = 10.0
     #: frames a marker must have been labeled (since the boot) for its history to count.
     chain_history_frames: int = 60
-    #: symmetric marker pairs (``_audit_swaps``) are re-scored every this many frames (staggered).
+    #: symmetric marker pairs (``_audit_swaps``) are checked every this many frames (staggered),
+    #: and re-scored when both come back; fit iterations of each of the two labelings.
     swap_audit_every: int = 24
+    swap_iterations: int = 15
+    #: a periodic audit fits the exchange only when the pair's joints (the current fit) are this many
+    #: squared standard deviations from their mean (a forearm turned half round: about 6.5).
+    swap_doubt_sd2: float = 2.0
+    #: a chain below a group tracked before is searched only once the group has been lost this long (s).
+    chain_lost_s: float = 0.25
     chain: ChainConfig = field(default_factory=ChainConfig)
 
 
@@ -199,6 +220,8 @@ class _Track:
     #: segments whose joint prior scores them (the group's and its parent's): ``_audit_swaps``
     swap_pairs: list[tuple[int, int, IntArray]] = field(default_factory=list)
     swap_due: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (P,) audit at once
+    swap_a: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (P,) the pairs' markers
+    swap_b: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     subtree_dofs: list[IntArray] = field(default_factory=list)  # (S,) DOFs of each segment and its descendants
     seen_frames: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (M,) frames labeled since the boot
     vouched: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (M,) placed by a chain search
@@ -323,6 +346,7 @@ class Labeler:
         pair_a = np.asarray(pa, dtype=np.int64)
         pair_b = np.asarray(pb, dtype=np.int64)
         pair_d = np.linalg.norm(ref[pair_a] - ref[pair_b], axis=1) if pa else np.zeros(0)
+        pairs = _swap_pairs(skel, groups, ref, self.config.rigid_tol_mm)
         return _Track(
             name=name,
             free_children=free_children,
@@ -348,9 +372,11 @@ class Labeler:
             chain_next=np.zeros(len(groups), dtype=np.int64),
             seen_frames=np.zeros(m, dtype=np.int64),
             vouched=np.zeros(m, dtype=bool),
-            swap_pairs=_swap_pairs(skel, groups, ref, self.config.rigid_tol_mm),
+            swap_pairs=pairs,
             subtree_dofs=_subtree_dofs(skel),
-            swap_due=np.zeros(len(_swap_pairs(skel, groups, ref, self.config.rigid_tol_mm)), dtype=bool),
+            swap_due=np.zeros(len(pairs), dtype=bool),
+            swap_a=np.array([a for a, _, _ in pairs], dtype=np.int64),
+            swap_b=np.array([b for _, b, _ in pairs], dtype=np.int64),
             group_start=np.cumsum([0] + [gm.size for _, gm in groups]).astype(np.int64),
             group_members=np.concatenate([gm for _, gm in groups] + [np.zeros(0, dtype=np.int64)]).astype(np.int64),
             dof_segment=np.repeat(np.arange(skel.n_segments), skel.dof_count).astype(np.int64),
@@ -632,6 +658,8 @@ class Labeler:
         above the tight floor: a model marker 30 mm off its subject's marker keeps its label through
         round 1 instead of being dropped and pulling its segment away. Not for every marker: a
         wrong label's residual history would widen its own gate and keep it."""
+        if not t.vouched.any():
+            return t.base_sigma[m]
         excess = np.where(t.vouched[m], np.maximum(t.resid_ms[m] - self.config.sigma_tight_mm**2, 0.0), 0.0)
         out: FloatArray = np.sqrt(t.base_sigma[m] ** 2 + 4.0 * excess)
         return out
@@ -856,6 +884,10 @@ class Labeler:
         cfg = self.config
         if not t.groups or cfg.chain_every <= 0:
             return None
+        lost_frames = cfg.chain_lost_s * cfg.rate_hz
+        if not nb_chain_due(lab, t.miss, t.seen_frames, cfg.reacq_after_frames, cfg.chain_history_frames,
+                            float(lost_frames)):
+            return None  # nothing lost that a chain search is for: the common case
         skel = t.skel
         n_lab = (t.group_mask & (lab >= 0)[None, :]).sum(axis=1)
         gmin = np.where(t.group_mask, t.miss[None, :], 10**9).min(axis=1)
@@ -876,6 +908,9 @@ class Labeler:
                     a = int(skel.parent[a])
                 if a < 0 or not labeled_seg[a]:
                     continue  # the anchor is not seen: nothing to hang the chain on
+            gm = t.groups[g][1]
+            if int(t.seen_frames[gm].min()) >= cfg.chain_history_frames and int(t.miss[gm].min()) < lost_frames:
+                continue  # tracked before and hidden briefly: the segment search finds it when it is back
             chain = [g]
             k = 0
             while k < len(chain):
@@ -890,6 +925,16 @@ class Labeler:
             reach = float(np.linalg.norm(model - centre, axis=1).max()) * 1.5 + cfg.chain.shell_mm
             if not (~taken & (np.linalg.norm(points - centre, axis=1) < reach)).any():
                 continue  # no free point the chain could take
+            # the top group must find a candidate (nothing below it is labeled otherwise): a cheap
+            # shell test about its joint centre, before any fit
+            r_top = np.linalg.norm(np.asarray(fit.model_markers, dtype=np.float64)[gm] - centre, axis=1)
+            held_top = lab[cm][lab[cm] >= 0]
+            pool = ~taken
+            pool[held_top] = True
+            r_pts = np.linalg.norm(points[pool] - centre, axis=1)
+            if not (np.abs(r_pts[None, :] - r_top[:, None]) < cfg.chain.shell_mm).any():
+                t.chain_next[g] = self._frame_index + cfg.chain_every
+                continue
             # one search per frame; this chain again in chain_every frames (right after a boot, at once)
             t.chain_next[g] = self._frame_index + cfg.chain_every
             self.stats["chain_searches"] += 1
@@ -957,16 +1002,21 @@ class Labeler:
         cfg = self.config
         if not t.swap_pairs or cfg.swap_audit_every <= 0:
             return None
-        for k, (a, b, segs) in enumerate(t.swap_pairs):
-            due = (self._frame_index + 5 * k) % cfg.swap_audit_every == 0 or t.swap_due[k]
-            if not due or lab[a] < 0 or lab[b] < 0:
-                continue
+        k = int(nb_swap_due(lab, t.miss, t.swap_a, t.swap_b, t.swap_due, self._frame_index, cfg.swap_audit_every))
+        if k >= 0:
+            # due: right after a chain search placed the pair, or periodically (and when both come
+            # back) if the pair's joints sit far from their mean: an exchanged pair turns its
+            # segment half round, which the current fit shows at no cost
+            a, b, segs = t.swap_pairs[k]
+            placed = bool(t.swap_due[k])
             t.swap_due[k] = False
+            prior = prior_dofs(t.skel, segs)
+            if not placed and prior_cost(fit, prior, cfg.chain) < cfg.swap_doubt_sd2 * cfg.chain.prior_mm2:
+                return None  # the pair's joints sit near their mean: nothing to doubt, no fit spent
             ts = time.perf_counter_ns()
             q_now = np.asarray(fit.q, dtype=np.float64)
-            prior = prior_dofs(t.skel, segs)
             mk = np.array([a, b], dtype=np.int64)
-            it = cfg.chain.iterations
+            it = cfg.swap_iterations
             # both labelings are fitted from the segment (and what hangs on it) at its reference
             # state: from the current pose the other one would need a half turn the fit cannot make
             q0 = q_now.copy()

@@ -300,7 +300,7 @@ async def test_stale_frames_are_dropped_unprocessed_and_a_clock_jump_is_followed
     assert reg.get("vststream_stale_dropped_total") == 0
 
 
-def test_a_capture_clock_that_jumped_is_followed_after_a_second() -> None:
+def test_stale_has_a_resume_level_and_a_jumped_capture_clock_is_followed_after_a_second() -> None:
     pipe = Pipeline(
         sources=[SourceSlot(url="list://a", factory=lambda: ListSource([]))],
         routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))], publishers=[], metrics=Registry(),
@@ -315,3 +315,7 @@ def test_a_capture_clock_that_jumped_is_followed_after_a_second() -> None:
     assert not pipe._stale(0, frame(5_000_000))  # a jump, not a backlog: the new lag is the usual one
     assert not pipe._stale(0, frame(5_000_000))
     assert pipe._stale(0, frame(5_100_000))
+    # while draining, "fresh" is within STALE_RESUME_US; after that, up to STALE_AFTER_US again
+    assert pipe._stale(0, frame(5_010_000))
+    assert not pipe._stale(0, frame(5_002_000))
+    assert not pipe._stale(0, frame(5_010_000))

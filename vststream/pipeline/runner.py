@@ -71,12 +71,14 @@ INLINE_BUDGET_US = 10_000
 
 #: A frame whose capture time is this much further behind the wall clock than the stream's usual
 #: lag (µs) is stale: the loop fell behind and frames queued up (in the socket buffer, where the
-#: latest-wins channel cannot see them). It is dropped unprocessed (counted) when a newer one waits,
-#: which costs ~30 µs instead of a label + solve, until the stream is fresh again. Measured at
-#: 1000 Hz on the loaded 2-core machine: 10 ms also dropped the catch-up bursts of a sender that was
-#: itself descheduled (a third of the frames); 50 ms bounds a backlog (it had grown to 2-3 s) and
-#: leaves a late sender's bursts alone.
-STALE_AFTER_US = 50_000
+#: latest-wins channel cannot see them). Stale frames are dropped unprocessed (counted) while a newer
+#: one waits, which costs ~30 µs instead of a label + solve, until a frame is within
+#: ``STALE_RESUME_US`` of the usual lag again (the backlog is drained, not kept at the threshold).
+#: Measured at 1000 Hz on the loaded 2-core machine: without it a loop that fell behind published
+#: frames 2-3 s late; a 10 ms threshold also dropped the catch-up bursts of a sender that was itself
+#: descheduled; 50 ms without the resume level kept the stream ~50 ms behind.
+STALE_AFTER_US = 20_000
+STALE_RESUME_US = 5_000
 #: How fast the usual lag may creep up (µs per frame): device clocks drift.
 LAG_DRIFT_US_PER_FRAME = 1
 #: Frames still stale after this long (µs) mean the capture clock jumped (a device restarted), not a
@@ -242,6 +244,7 @@ class Pipeline:
         #: per route, the smallest (wall clock − capture time) seen, drifting up slowly (µs)
         self._lag_floor: list[int | None] = [None] * len(self.routes)
         self._stale_since: list[int | None] = [None] * len(self.routes)
+        self._draining = [False] * len(self.routes)
         self.stale_after_us = STALE_AFTER_US
         self._fanout_hist = metrics.histogram("vststream_stage_latency_us", stage="fanout")
         metrics.add_collector(self._collect)
@@ -415,9 +418,12 @@ class Pipeline:
         floor = self._lag_floor[r_i]
         floor = lag if floor is None else min(floor + LAG_DRIFT_US_PER_FRAME, lag)
         self._lag_floor[r_i] = floor
-        if lag - floor <= self.stale_after_us:
+        excess = lag - floor
+        if excess <= (STALE_RESUME_US if self._draining[r_i] else self.stale_after_us):
             self._stale_since[r_i] = None
+            self._draining[r_i] = False
             return False
+        self._draining[r_i] = True
         since = self._stale_since[r_i]
         if since is None:
             self._stale_since[r_i] = now
@@ -425,6 +431,7 @@ class Pipeline:
             log.info("route %d: capture times jumped by %.0f ms; following the new clock", r_i, (lag - floor) / 1000)
             self._lag_floor[r_i] = lag
             self._stale_since[r_i] = None
+            self._draining[r_i] = False
             return False
         return True
 

@@ -1,11 +1,14 @@
 """WebSocket publisher (PROTOCOLS.md section 2) with the HTTP side of the same port.
 
 One mailbox and one relay task per client (DESIGN.md convention 7): ``publish`` never awaits. A
-client whose relay is idle and whose transport buffer is under ``write_limit`` gets the frame
-written at once (the cost of websockets' ``broadcast``: ~9 µs per client-message here against ~17 µs
-through the relay); otherwise the frame goes into the client's one-frame slot for its relay, and a
-frame still waiting there is replaced (latest wins; counted, and told with a ``dropped`` notice when
-the client's rate is ``all``). Each frame is encoded at most once per distinct subscription (``FrameEncoder`` cache).
+client whose relay is idle and whose transport buffer is empty gets the frame written at once:
+the whole WebSocket frame (header + payload) is built once per frame per distinct subscription
+and the same bytes go to ``transport.write`` of every client without an extension (measured with
+benchmarks/bench_e2e.py: ~5 µs a client for 200 clients at 240 Hz, fan-out p50 ≈ 1 ms); a client
+that negotiated permessage-deflate goes through websockets' own framing. Otherwise the frame goes
+into the client's one-frame slot for its relay, and a frame still waiting there is replaced (latest
+wins; counted, and told with a ``dropped`` notice when the client's rate is ``all``). Each frame is
+encoded at most once per distinct subscription (``FrameEncoder`` cache).
 A relay whose send does not finish within ``stall_timeout_s`` (the peer stopped reading, so the
 write buffer sits above ``write_limit``) has its transport aborted: the buffer is freed and the
 others never wait. permessage-deflate is off unless asked for (notes/fanout.md: it saturates near

@@ -139,6 +139,10 @@ class LabelerConfig:
     boot: BootConfig = field(default_factory=BootConfig)
     #: a lost chain of groups (an arm) is searched every this many frames (staggered): ``chains.py``.
     chain_every: int = 12
+    #: longest chain searched (groups: an arm from the clavicle is 4).
+    chain_max_groups: int = 4
+    #: searches of one chain that change nothing space out, doubling, to at most this (s).
+    chain_backoff_max_s: float = 1.0
     #: for this many frames after a boot, audits, searches and flip checks run every frame.
     eager_frames: int = 12
     #: a chain's search result replaces its labels when it scores this much better (mm², chains.py).
@@ -228,6 +232,7 @@ class _Track:
     jumped: bool = False  # a chain search re-posed a limb this frame (the predictor restarts)
     eager_until: int = 0  # audits and searches run every frame until this frame (right after a boot)
     chain_next: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (G,) next chain search
+    chain_fail: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (G,) searches in vain
     q_zero: FloatArray = field(default_factory=lambda: np.zeros(0))  # (D,) the reference joint state
 
 
@@ -370,6 +375,7 @@ class Labeler:
             group_mask=group_mask,
             group_parent=group_parents(skel, groups),
             chain_next=np.zeros(len(groups), dtype=np.int64),
+            chain_fail=np.zeros(len(groups), dtype=np.int64),
             seen_frames=np.zeros(m, dtype=np.int64),
             vouched=np.zeros(m, dtype=bool),
             swap_pairs=pairs,
@@ -916,6 +922,8 @@ class Labeler:
             while k < len(chain):
                 chain.extend(int(c) for c in np.flatnonzero(t.group_parent == chain[k]))
                 k += 1
+            if len(chain) > cfg.chain_max_groups:
+                continue  # not a limb (a thorax with head and arms): losing it is the boot's business
             cm = np.concatenate([t.groups[c][1] for c in chain]).astype(np.int64)
             seg_R = np.asarray(fit.seg2world_R, dtype=np.float64)
             seg_t = np.asarray(fit.seg2world_t, dtype=np.float64)
@@ -935,8 +943,11 @@ class Labeler:
             if not (np.abs(r_pts[None, :] - r_top[:, None]) < cfg.chain.shell_mm).any():
                 t.chain_next[g] = self._frame_index + cfg.chain_every
                 continue
-            # one search per frame; this chain again in chain_every frames (right after a boot, at once)
-            t.chain_next[g] = self._frame_index + cfg.chain_every
+            # one search per frame; this chain again in chain_every frames, doubling with every search
+            # that changes nothing (at most chain_backoff_max_s apart; right after a boot, at once)
+            wait = cfg.chain_every * (1 << min(int(t.chain_fail[g]), 10))
+            t.chain_next[g] = self._frame_index + min(wait, max(cfg.chain_every, int(cfg.chain_backoff_max_s * cfg.rate_hz)))
+            t.chain_fail[g] += 1
             self.stats["chain_searches"] += 1
             held = lab[cm][lab[cm] >= 0]
             avail = ~taken
@@ -985,6 +996,7 @@ class Labeler:
             lab[:] = new_lab
             taken[lab[cm][lab[cm] >= 0]] = True
             self.stats["chain_searches_found"] += 1
+            t.chain_fail[g] = 0
             t.jumped = True
             for k, (a, b, _) in enumerate(t.swap_pairs):
                 if a in cm or b in cm:
@@ -1067,6 +1079,8 @@ class Labeler:
         res = np.asarray(fit.residuals, dtype=np.float64)
         t.seen_frames += lab >= 0
         t.vouched &= lab >= 0
+        if t.chain_fail.any():  # a group seen again starts its next loss with short search intervals
+            t.chain_fail[(t.group_mask & (lab >= 0)[None, :]).any(axis=1)] = 0
         frozen_dofs = np.empty(t.skel.n_dof, dtype=np.bool_)
         frozen_markers = np.empty(t.skel.n_markers, dtype=np.bool_)
         n_back, rms = nb_update_state(
@@ -1175,6 +1189,7 @@ class Labeler:
         t.seg_lost[:] = False
         t.pose_doubt[:] = False
         t.chain_next[:] = 0  # every incomplete limb chain is searched in the next frames
+        t.chain_fail[:] = 0
         t.seen_frames[:] = lm
         t.vouched[:] = False
         t.eager_until = self._frame_index + self.config.eager_frames

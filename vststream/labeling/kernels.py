@@ -465,3 +465,29 @@ def nb_swap_due(
         if (frame_index + 5 * k) % every == 0 or due[k] or (miss[a] > 0 and miss[b] > 0):
             return k
     return -1
+
+
+@njit
+def nb_chain_bookkeeping(
+    lab: IntArray, seen_frames: IntArray, vouched: BoolArray, chain_fail: IntArray, group_start: IntArray,
+    group_members: IntArray,
+) -> bool:  # pragma: no cover - compiled
+    """``Labeler._update_state``'s chain-search bookkeeping, in place: frames labeled since the boot,
+    chain-search vouches dropped for markers not labeled now, and the back-off of groups with a
+    label reset. Returns whether any marker is still vouched for."""
+    any_vouched = False
+    for k in range(lab.shape[0]):
+        if lab[k] >= 0:
+            seen_frames[k] += 1
+            if vouched[k]:
+                any_vouched = True
+        else:
+            vouched[k] = False
+    for g in range(group_start.shape[0] - 1):
+        if chain_fail[g] == 0:
+            continue
+        for i in range(group_start[g], group_start[g + 1]):
+            if lab[group_members[i]] >= 0:
+                chain_fail[g] = 0
+                break
+    return any_vouched

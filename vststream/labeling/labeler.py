@@ -57,6 +57,7 @@ from vststream.labeling.chains import (
     search_chain,
 )
 from vststream.labeling.kernels import (
+    nb_chain_bookkeeping,
     nb_chain_due,
     nb_rigid_consistency,
     nb_round2_sigma,
@@ -229,6 +230,7 @@ class _Track:
     subtree_dofs: list[IntArray] = field(default_factory=list)  # (S,) DOFs of each segment and its descendants
     seen_frames: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (M,) frames labeled since the boot
     vouched: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (M,) placed by a chain search
+    any_vouched: bool = False  # vouched.any(), kept by _update_state
     jumped: bool = False  # a chain search re-posed a limb this frame (the predictor restarts)
     eager_until: int = 0  # audits and searches run every frame until this frame (right after a boot)
     chain_next: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (G,) next chain search
@@ -664,7 +666,7 @@ class Labeler:
         above the tight floor: a model marker 30 mm off its subject's marker keeps its label through
         round 1 instead of being dropped and pulling its segment away. Not for every marker: a
         wrong label's residual history would widen its own gate and keep it."""
-        if not t.vouched.any():
+        if not t.any_vouched:
             return t.base_sigma[m]
         excess = np.where(t.vouched[m], np.maximum(t.resid_ms[m] - self.config.sigma_tight_mm**2, 0.0), 0.0)
         out: FloatArray = np.sqrt(t.base_sigma[m] ** 2 + 4.0 * excess)
@@ -992,6 +994,7 @@ class Labeler:
             res = np.asarray(new_fit.residuals, dtype=np.float64)[mk]
             t.resid_ms[mk] = np.maximum(t.resid_ms[mk], np.minimum(np.nan_to_num(res) ** 2, 400.0))
             t.vouched[mk] = True
+            t.any_vouched = True
             taken[held] = False
             lab[:] = new_lab
             taken[lab[cm][lab[cm] >= 0]] = True
@@ -1077,10 +1080,10 @@ class Labeler:
         # reacq_after_frames, or dropped on residuals), residual statistics, miss counters, and the
         # segments with no labeled marker of their own (no measured velocity: held, not extrapolated)
         res = np.asarray(fit.residuals, dtype=np.float64)
-        t.seen_frames += lab >= 0
-        t.vouched &= lab >= 0
-        if t.chain_fail.any():  # a group seen again starts its next loss with short search intervals
-            t.chain_fail[(t.group_mask & (lab >= 0)[None, :]).any(axis=1)] = 0
+        # frames labeled since the boot; vouches of markers lost now dropped; a group seen again
+        # starts its next loss with short search intervals
+        t.any_vouched = bool(nb_chain_bookkeeping(lab, t.seen_frames, t.vouched, t.chain_fail, t.group_start,
+                                                  t.group_members))
         frozen_dofs = np.empty(t.skel.n_dof, dtype=np.bool_)
         frozen_markers = np.empty(t.skel.n_markers, dtype=np.bool_)
         n_back, rms = nb_update_state(
@@ -1192,6 +1195,7 @@ class Labeler:
         t.chain_fail[:] = 0
         t.seen_frames[:] = lm
         t.vouched[:] = False
+        t.any_vouched = False
         t.eager_until = self._frame_index + self.config.eager_frames
         t.predictor.reset(np.asarray(fit.q, dtype=np.float64), np.asarray(fit.model_markers, dtype=np.float64))
         rms = float(fit.rms_mm)

@@ -131,8 +131,9 @@ class LabelerConfig:
     #: re-initialise a subject with fewer than this fraction of markers labeled for this long.
     reinit_fraction: float = 0.25
     reinit_after_s: float = 0.25
-    #: retry interval of a failed boot (s).
+    #: retry interval of a failed boot (s), doubling with every failed attempt up to boot_retry_max_s.
     boot_retry_s: float = 0.02
+    boot_retry_max_s: float = 0.25
     #: fit iterations per round.
     iterations_round1: int = 2
     iterations_round2: int = 2
@@ -231,6 +232,7 @@ class _Track:
     seen_frames: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (M,) frames labeled since the boot
     vouched: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (M,) placed by a chain search
     any_vouched: bool = False  # vouched.any(), kept by _update_state
+    boot_fails: int = 0  # boot attempts that failed in a row (their retry interval doubles)
     jumped: bool = False  # a chain search re-posed a limb this frame (the predictor restarts)
     eager_until: int = 0  # audits and searches run every frame until this frame (right after a boot)
     chain_next: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (G,) next chain search
@@ -1151,7 +1153,11 @@ class Labeler:
             res = None
         ns = time.perf_counter_ns() - ts
         if res is None:
-            t.next_boot_frame = self._frame_index + max(1, int(cfg.boot_retry_s * cfg.rate_hz))
+            # a cloud the model does not fit (another person, a wrong subject file) would otherwise
+            # cost a full boot every boot_retry_s: failed attempts space out, doubling to boot_retry_max_s
+            wait_s = min(cfg.boot_retry_s * (1 << min(t.boot_fails, 16)), max(cfg.boot_retry_max_s, cfg.boot_retry_s))
+            t.boot_fails += 1
+            t.next_boot_frame = self._frame_index + max(1, int(wait_s * cfg.rate_hz))
             return None, None, ns
         lab = np.where(res.labels >= 0, avail[np.maximum(res.labels, 0)], -1).astype(np.int64)
         self._start_tracking(t, lab, res.fit)
@@ -1191,6 +1197,7 @@ class Labeler:
         t.miss[:] = np.where(lm, 0, 10**6)
         t.seg_lost[:] = False
         t.pose_doubt[:] = False
+        t.boot_fails = 0
         t.chain_next[:] = 0  # every incomplete limb chain is searched in the next frames
         t.chain_fail[:] = 0
         t.seen_frames[:] = lm

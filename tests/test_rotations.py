@@ -114,3 +114,23 @@ def test_orthonormalize_returns_nearest_rotation(noise: float) -> None:
     np.testing.assert_allclose(r @ np.swapaxes(r, -1, -2), np.broadcast_to(np.eye(3), r.shape), atol=1e-12)
     np.testing.assert_allclose(np.linalg.det(r), 1.0, atol=1e-12)
     assert np.max(np.abs(r - m)) < 10 * noise
+
+
+def test_compiled_matrix_to_quat_matches_the_numpy_reference_on_every_branch() -> None:
+    """The compiled Shepperd kernel (what every pose encoder calls) gives the numpy reference's
+    quaternions bit for bit: random turns, the identity, turns within 1e-9 of π about each axis
+    (each of the four branches), batches of any shape; non-finite input falls back to numpy."""
+    from vststream.geometry.rotations import matrix_to_quat_numpy
+
+    rng = np.random.default_rng(7)
+    v = rng.normal(size=(5000, 3))
+    v = v / np.linalg.norm(v, axis=1, keepdims=True) * rng.uniform(0.0, np.pi, (5000, 1))
+    near_pi = np.eye(3) * (np.pi - 1e-9)
+    v = np.vstack([v, np.zeros((1, 3)), near_pi, -near_pi])
+    r = helical_to_matrix(v)
+    np.testing.assert_array_equal(matrix_to_quat(r), matrix_to_quat_numpy(r))
+    assert matrix_to_quat(r[0]).shape == (4,)
+    assert matrix_to_quat(r[:12].reshape(3, 4, 3, 3)).shape == (3, 4, 4)
+    bad = r[:3].copy()
+    bad[1, 0, 0] = np.nan
+    np.testing.assert_array_equal(matrix_to_quat(bad), matrix_to_quat_numpy(bad))

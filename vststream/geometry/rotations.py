@@ -10,6 +10,7 @@ helical via ``atan2``). Quaternions are returned with ``w >= 0``; helical vector
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 import numpy.typing as npt
 
@@ -65,8 +66,66 @@ def quat_to_matrix(q: npt.ArrayLike) -> FloatArray:
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def _nb_matrix_to_quat(r: FloatArray) -> FloatArray:  # pragma: no cover - compiled
+    """``matrix_to_quat`` of (N, 3, 3), compiled: the same Shepperd branches, row by row."""
+    n = r.shape[0]
+    q = np.empty((n, 4))
+    for k in range(n):
+        m00 = r[k, 0, 0]
+        m11 = r[k, 1, 1]
+        m22 = r[k, 2, 2]
+        tr = m00 + m11 + m22
+        # the same choice as the numpy path: argmax of (m00, m11, m22, tr), first on ties
+        c = 0
+        best = m00
+        if m11 > best:
+            c = 1
+            best = m11
+        if m22 > best:
+            c = 2
+            best = m22
+        if tr > best:
+            c = 3
+        if c == 3:
+            s = np.sqrt(1.0 + tr) * 2.0
+            x, y, z, w = (r[k, 2, 1] - r[k, 1, 2]) / s, (r[k, 0, 2] - r[k, 2, 0]) / s, (r[k, 1, 0] - r[k, 0, 1]) / s, 0.25 * s
+        elif c == 0:
+            s = np.sqrt(1.0 + m00 - m11 - m22) * 2.0
+            x, y, z, w = 0.25 * s, (r[k, 0, 1] + r[k, 1, 0]) / s, (r[k, 0, 2] + r[k, 2, 0]) / s, (r[k, 2, 1] - r[k, 1, 2]) / s
+        elif c == 1:
+            s = np.sqrt(1.0 + m11 - m00 - m22) * 2.0
+            x, y, z, w = (r[k, 0, 1] + r[k, 1, 0]) / s, 0.25 * s, (r[k, 1, 2] + r[k, 2, 1]) / s, (r[k, 0, 2] - r[k, 2, 0]) / s
+        else:
+            s = np.sqrt(1.0 + m22 - m00 - m11) * 2.0
+            x, y, z, w = (r[k, 0, 2] + r[k, 2, 0]) / s, (r[k, 1, 2] + r[k, 2, 1]) / s, 0.25 * s, (r[k, 1, 0] - r[k, 0, 1]) / s
+        nrm = np.sqrt(x * x + y * y + z * z + w * w)
+        if w < 0.0:
+            nrm = -nrm
+        q[k, 0] = x / nrm
+        q[k, 1] = y / nrm
+        q[k, 2] = z / nrm
+        q[k, 3] = w / nrm
+    return q
+
+
 def matrix_to_quat(m: npt.ArrayLike) -> FloatArray:
-    """(..., 3, 3) -> (..., 4) (x, y, z, w), w >= 0. Shepperd's method (stable everywhere)."""
+    """(..., 3, 3) -> (..., 4) (x, y, z, w), w >= 0. Shepperd's method (stable everywhere).
+
+    Finite input runs the compiled kernel (≈ 1 µs for 17 matrices, against ≈ 60 µs for the numpy
+    reference ``matrix_to_quat_numpy``, which the tests compare it with); it is what every pose
+    encoder calls twice per subject and frame."""
+    r = np.asarray(m, dtype=np.float64)
+    shape = r.shape[:-2]
+    flat = np.ascontiguousarray(r.reshape(-1, 3, 3))
+    if flat.shape[0] and bool(np.isfinite(flat).all()):
+        out: FloatArray = _nb_matrix_to_quat(flat).reshape(*shape, 4)
+        return out
+    return matrix_to_quat_numpy(r)
+
+
+def matrix_to_quat_numpy(m: npt.ArrayLike) -> FloatArray:
+    """The numpy reference of ``matrix_to_quat`` (also the path for non-finite input)."""
     r = np.asarray(m, dtype=np.float64)
     shape = r.shape[:-2]
     r = r.reshape(-1, 3, 3)

@@ -113,8 +113,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "merge": Key(str, "time", "several sources: merged by capture time, or one source per subject (\"per-subject\")",
                      _one_of("time", "per-subject")),
         "merge_window_us": Key(int, 2000, "frames of different sources this close in capture time are merged", _positive),
-        "processing": Key(str, "thread", "label + solve in a worker thread (the loop stays responsive), "
-                          "a child process (its own core) or inline", _one_of("thread", "process", "inline")),
+        "processing": Key(str, "thread", "label + solve: \"thread\" on the event loop while frames are cheap and "
+                          "in a worker thread while they are slow (a boot), \"process\" in a child process "
+                          "(its own core), \"inline\" always on the loop", _one_of("thread", "process", "inline")),
         "queue_frames": Key(int, 2, "frames that may wait for label + solve; beyond it the oldest is dropped",
                             lambda v: None if 1 <= v <= 1000 else "must be from 1 to 1000"),
         "restart_sources": Key(bool, True, "reopen a source that fails or ends, with a capped backoff"),

@@ -491,3 +491,95 @@ def nb_chain_bookkeeping(
                 chain_fail[g] = 0
                 break
     return any_vouched
+
+
+@njit
+def nb_segment_combos(
+    cands: IntArray, n_cands: IntArray, pts: FloatArray, model: FloatArray, rel_m: FloatArray, rel_p: FloatArray,
+    dm: FloatArray, tol_mm: float, chiral_min: float,
+) -> tuple[IntArray, FloatArray, IntArray]:  # pragma: no cover - compiled
+    """``reacquire.search_segment``'s enumeration, compiled: every labeling in
+    ``itertools.product`` order of the candidate lists (``cands[j, :n_cands[j]]``, −1 = none) with
+    at least two markers, no point twice, every pairwise distance within ``tol_mm`` of the model's
+    and (three or more markers) not a mirror image (``reacquire.mirrored``). Returns (markers
+    labeled, sum of distances to the predictions, labeling) per kept labeling, in order."""
+    k = cands.shape[0]
+    total = 1
+    for j in range(k):
+        total *= n_cands[j]
+    out_n = np.empty(total, dtype=np.int64)
+    out_cost = np.empty(total)
+    out_combo = np.empty((total, k), dtype=np.int64)
+    idx = np.zeros(k, dtype=np.int64)
+    combo = np.empty(k, dtype=np.int64)
+    sel = np.empty(k, dtype=np.int64)
+    f = 0
+    for t in range(total):
+        r = t
+        for j in range(k - 1, -1, -1):
+            idx[j] = r % n_cands[j]
+            r //= n_cands[j]
+        ns = 0
+        for j in range(k):
+            combo[j] = cands[j, idx[j]]
+            if combo[j] >= 0:
+                sel[ns] = j
+                ns += 1
+        if ns < 2:
+            continue
+        dup = False
+        for a in range(ns):
+            for b in range(a + 1, ns):
+                if combo[sel[a]] == combo[sel[b]]:
+                    dup = True
+        if dup:
+            continue
+        worst = 0.0
+        for a in range(ns):
+            pa = combo[sel[a]]
+            for b in range(a + 1, ns):
+                pb = combo[sel[b]]
+                dx = pts[pa, 0] - pts[pb, 0]
+                dy = pts[pa, 1] - pts[pb, 1]
+                dz = pts[pa, 2] - pts[pb, 2]
+                e = abs(np.sqrt(dx * dx + dy * dy + dz * dz) - dm[sel[a], sel[b]])
+                if e > worst:
+                    worst = e
+        if worst > tol_mm:
+            continue
+        if ns >= 3:
+            best = 0.0
+            sign = 0.0
+            for a in range(ns):
+                for b in range(a + 1, ns):
+                    for c in range(b + 1, ns):
+                        ma, mb, mc = sel[a], sel[b], sel[c]
+                        det_m = (rel_m[ma, 0] * (rel_m[mb, 1] * rel_m[mc, 2] - rel_m[mb, 2] * rel_m[mc, 1])
+                                 - rel_m[ma, 1] * (rel_m[mb, 0] * rel_m[mc, 2] - rel_m[mb, 2] * rel_m[mc, 0])
+                                 + rel_m[ma, 2] * (rel_m[mb, 0] * rel_m[mc, 1] - rel_m[mb, 1] * rel_m[mc, 0]))
+                        na = np.sqrt(rel_m[ma, 0] ** 2 + rel_m[ma, 1] ** 2 + rel_m[ma, 2] ** 2)
+                        nb = np.sqrt(rel_m[mb, 0] ** 2 + rel_m[mb, 1] ** 2 + rel_m[mb, 2] ** 2)
+                        nc = np.sqrt(rel_m[mc, 0] ** 2 + rel_m[mc, 1] ** 2 + rel_m[mc, 2] ** 2)
+                        scale = na * nb * nc
+                        if scale > 0 and abs(det_m) / scale > max(best, chiral_min):
+                            best = abs(det_m) / scale
+                            pa, pb, pc = combo[ma], combo[mb], combo[mc]
+                            det_p = (rel_p[pa, 0] * (rel_p[pb, 1] * rel_p[pc, 2] - rel_p[pb, 2] * rel_p[pc, 1])
+                                     - rel_p[pa, 1] * (rel_p[pb, 0] * rel_p[pc, 2] - rel_p[pb, 2] * rel_p[pc, 0])
+                                     + rel_p[pa, 2] * (rel_p[pb, 0] * rel_p[pc, 1] - rel_p[pb, 1] * rel_p[pc, 0]))
+                            sign = det_m * det_p
+            if sign < 0:
+                continue
+        cost = 0.0
+        for a in range(ns):
+            m = sel[a]
+            p = combo[m]
+            dx = pts[p, 0] - model[m, 0]
+            dy = pts[p, 1] - model[m, 1]
+            dz = pts[p, 2] - model[m, 2]
+            cost += np.sqrt(dx * dx + dy * dy + dz * dz)
+        out_n[f] = ns
+        out_cost[f] = cost
+        out_combo[f, :] = combo
+        f += 1
+    return out_n[:f], out_cost[:f], out_combo[:f]

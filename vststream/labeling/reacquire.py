@@ -45,13 +45,15 @@ def search_segment(
     tol_mm: float,
     max_angle_rad: float = 1.6,
     single_max_mm: float = float("inf"),
+    backend: str = "numba",
 ) -> IntArray | None:
     """Labels (K,) (point index or -1) for a segment's K model markers (K, 3) about ``centre``.
 
     model: the markers' predicted positions (their distances to ``centre`` are the radii).
     single_max_mm: a one-marker segment's only shell candidate must also lie this close to its
     prediction (a shell alone is a weak test). Returns None when nothing consistent (and
-    unambiguous) is found.
+    unambiguous) is found. backend: "numba" enumerates the labelings in a compiled kernel
+    (``kernels.nb_segment_combos``, the same order and tests), "numpy" in Python (the reference).
     """
     k = model.shape[0]
     idx = np.flatnonzero(available)
@@ -86,7 +88,19 @@ def search_segment(
         return None
     dm = np.linalg.norm(model[:, None, :] - model[None, :, :], axis=2)
     found: list[tuple[int, float, tuple[int, ...]]] = []
-    for combo in itertools.product(*cands):
+    if backend == "numba":
+        from vststream.labeling.kernels import nb_segment_combos
+
+        width = max(len(cl) for cl in cands)
+        table = np.full((k, width), -1, dtype=np.int64)
+        for j, cl in enumerate(cands):
+            table[j, : len(cl)] = cl
+        n_sel, costs, combos = nb_segment_combos(
+            table, np.array([len(cl) for cl in cands], dtype=np.int64), np.ascontiguousarray(pts),
+            np.ascontiguousarray(model, dtype=np.float64), np.ascontiguousarray(rel_m), np.ascontiguousarray(rel_p),
+            np.ascontiguousarray(dm), float(tol_mm), CHIRAL_MIN)
+        found = [(int(n_sel[i]), float(costs[i]), tuple(int(x) for x in combos[i])) for i in range(n_sel.shape[0])]
+    for combo in (itertools.product(*cands) if backend != "numba" else ()):
         sel = [j for j in range(k) if combo[j] >= 0]
         used = [combo[j] for j in sel]
         if len(used) < 2 or len(set(used)) != len(used):

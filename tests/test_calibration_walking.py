@@ -11,33 +11,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from tests.conftest import shared_data
+from tests.labeling_score import score_unlabeled
 from vststream.cli import main
-from vststream.commands.process import load_models, read_c3d_input
-from vststream.labeling.processor import FrameProcessor
-
-
-def _score(model: Path, trial: Path) -> tuple[float, float]:
-    subjects = load_models([str(model)])
-    inp = read_c3d_input(trial, subjects, unlabeled=True, sel=None, seed=0, rate=None)
-    assert inp.truth is not None
-    m = subjects[0][1].n_markers
-    proc = FrameProcessor(subjects, rate_hz=inp.rate_hz)
-    correct = wrong = visible = 0
-    for mf, truth in zip(inp.frames, inp.truth, strict=True):
-        proc.process(mf)
-        got = proc.last_labels[0]
-        want = np.full(m, -1, dtype=np.int64)
-        mine = np.flatnonzero(truth[:, 0] == 0)
-        want[truth[mine, 1]] = mine
-        vis = want >= 0
-        visible += int(vis.sum())
-        correct += int((vis & (got == want)).sum())
-        wrong += int((vis & (got >= 0) & (got != want)).sum())
-    return 100.0 * correct / visible, 100.0 * wrong / visible
 
 
 @pytest.mark.timeout(300)
@@ -49,9 +27,8 @@ def test_calibrated_subject_labels_its_walking_trial(tmp_path: Path, capsys: pyt
     assert main(["calibrate", "--model", str(template), "--static", str(static), "--name", "ANTO_M",
                  "--output", str(out)]) == 0
     capsys.readouterr()
-    correct, wrong = _score(out, Path(walking))
-    assert correct >= 99.0, f"{correct:.2f} % correct"
-    assert wrong <= 0.5, f"{wrong:.2f} % wrong"
+    sc = score_unlabeled(out, Path(walking))
+    assert sc.pct_correct >= 99.0, f"{sc.pct_correct:.2f} % correct"
+    assert sc.pct_wrong <= 0.5, f"{sc.pct_wrong:.2f} % wrong"
     # for comparison (the issue asks for it): the uncalibrated template labels none of it
-    correct0, _ = _score(Path(template), Path(walking))
-    assert correct0 < 50.0
+    assert score_unlabeled(Path(template), Path(walking)).pct_correct < 50.0

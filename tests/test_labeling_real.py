@@ -16,12 +16,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from tests.conftest import shared_data
-from vststream.commands.process import load_models, read_c3d_input
-from vststream.labeling.processor import FrameProcessor
+from tests.labeling_score import score_unlabeled
 
 # (model, trial, correct >= %, wrong <= %, the wrist pair labeled the other way round, or None)
 CASES = [
@@ -37,41 +35,18 @@ def test_static_trial_unlabeled(vsk: str, c3d: str, min_correct: float, max_wron
                                 swapped: tuple[str, str] | None) -> None:
     model = shared_data(f"vst/cadop-pyCGM/{vsk}")
     trial = shared_data(f"c3d/cadop-pyCGM/{c3d}")
-    subjects = load_models([str(model)])
-    inp = read_c3d_input(Path(trial), subjects, unlabeled=True, sel=None, seed=0, rate=None)
-    assert inp.truth is not None
-    skel = subjects[0][1]
-    proc = FrameProcessor(subjects, rate_hz=inp.rate_hz)
-    m = skel.n_markers
-    correct = np.zeros(m, dtype=np.int64)
-    wrong = np.zeros(m, dtype=np.int64)
-    visible = np.zeros(m, dtype=np.int64)
-    pair = [skel.marker_names.index(n) for n in swapped] if swapped else []
-    exchanged = 0
-    for mf, truth in zip(inp.frames, inp.truth, strict=True):
-        proc.process(mf)
-        got = proc.last_labels[0]
-        want = np.full(m, -1, dtype=np.int64)
-        mine = np.flatnonzero(truth[:, 0] == 0)
-        want[truth[mine, 1]] = mine
-        vis = want >= 0
-        visible += vis
-        correct += vis & (got == want)
-        wrong += vis & (got >= 0) & (got != want)
-        if pair:
-            a, b = pair
-            exchanged += int(want[a] >= 0 and want[b] >= 0 and got[a] == want[b] and got[b] == want[a])
-    n_vis = int(visible.sum())
-    pct_correct = 100.0 * int(correct.sum()) / n_vis
-    pct_wrong = 100.0 * int(wrong.sum()) / n_vis
-    assert pct_correct >= min_correct, f"{c3d}: {pct_correct:.2f} % correct"
-    assert pct_wrong <= max_wrong, f"{c3d}: {pct_wrong:.2f} % wrong"
+    sc = score_unlabeled(Path(model), Path(trial), swapped)
+    assert sc.pct_correct >= min_correct, f"{c3d}: {sc.pct_correct:.2f} % correct"
+    assert sc.pct_wrong <= max_wrong, f"{c3d}: {sc.pct_wrong:.2f} % wrong"
+    pair = [sc.marker_names.index(n) for n in swapped] if swapped else []
+    correct, visible = sc.correct, sc.visible
     # every other marker: correct on >= 97 % of the frames it is visible in (the first frames after
     # the boot and the chain searches that place the arms are the rest)
-    for k, name in enumerate(skel.marker_names):
+    for k, name in enumerate(sc.marker_names):
         if k in pair:
             continue
         assert correct[k] >= 0.97 * visible[k], f"{c3d}: {name} correct on {correct[k]} of {visible[k]} frames"
     if pair:
+        exchanged = sc.exchanged
         # the ambiguous pair is labeled the other way round, and consistently so (never half of it)
         assert exchanged >= 0.97 * min(visible[pair[0]], visible[pair[1]]), f"{c3d}: {swapped} exchanged {exchanged}"

@@ -7,6 +7,8 @@ placed symmetric about its forearm is recognised as exchangeable.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 
@@ -86,12 +88,7 @@ def test_search_chain_finds_an_arm_far_from_its_prediction(demo: Skeleton, seed:
     assert float(far.max()) > 60.0  # the held arm is nowhere near its markers (the case being tested)
     avail = np.ones(points.shape[0], dtype=bool)
     avail[lab[lab >= 0]] = False
-
-    def fit_fn(lab2: np.ndarray, q0: np.ndarray) -> object:
-        obs = np.full((demo.n_markers, 3), np.nan)
-        obs[lab2 >= 0] = points[lab2[lab2 >= 0]]
-        return solver.fit(obs, q0, iterations=15)
-
+    fit_fn = _fitter(demo, solver, points)
     found = search_chain(demo, groups, chain, lab, points, avail, fit_fn, base, ChainConfig(miss_mm=20.0))
     assert found is not None
     new_lab, fit, score = found
@@ -111,14 +108,20 @@ def test_search_chain_refuses_two_equally_good_hands(demo: Skeleton) -> None:
     pts = np.vstack([points, twin[None, :]])
     avail = np.ones(pts.shape[0], dtype=bool)
     avail[lab[lab >= 0]] = False
-
-    def fit_fn(lab2: np.ndarray, q0: np.ndarray) -> object:
-        obs = np.full((demo.n_markers, 3), np.nan)
-        obs[lab2 >= 0] = pts[lab2[lab2 >= 0]]
-        return solver.fit(obs, q0, iterations=15)
-
+    fit_fn = _fitter(demo, solver, pts)
     assert search_chain(demo, groups, [chain[-1]], truth_without(truth, hand), pts, avail, fit_fn,
                         fit_fn(truth_without(truth, hand), np.asarray(base.q)), ChainConfig(miss_mm=20.0)) is None
+
+
+def _fitter(skel: Skeleton, solver: Solver, points: np.ndarray) -> Callable[[np.ndarray, np.ndarray], object]:
+    """The search's ``fit_fn``: fit the subject to ``points`` under a labeling (15 iterations)."""
+
+    def fit_fn(lab: np.ndarray, q0: np.ndarray) -> object:
+        obs = np.full((skel.n_markers, 3), np.nan)
+        obs[lab >= 0] = points[lab[lab >= 0]]
+        return solver.fit(obs, q0, iterations=15)
+
+    return fit_fn
 
 
 def truth_without(truth: np.ndarray, markers: np.ndarray) -> np.ndarray:

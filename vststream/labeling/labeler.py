@@ -26,7 +26,11 @@ by at most one subject):
    may take a point held by the *lone* label of another group (nothing rigid confirms it: a heel
    booted on the ankle's point fits its chain to ~1 mm and would otherwise hold the point forever)
    when it labels the whole group or three of its markers rigidly; the robbed segment is then
-   predicted from the reference pose. When round 2 changes nothing, the first fit stands.
+   predicted from the reference pose. A limb whose top group is lost for good (never tracked since
+   the boot, or unseen for 0.25 s) is searched as a chain, proximal first, scored by the fit
+   (``chains.py``, ``_search_lost_chains``): a real subject file 20–40 mm off its body, a static pose
+   far from neutral. Two markers a half turn exchanges (a wrist pair) are decided by the joint
+   prior (``_audit_swaps``). When round 2 changes nothing, the first fit stands.
 6. **Re-initialisation**: a subject with too few labeled markers for ``reinit_after_s`` goes
    back to booting (``boot.py``) from the free points, with its last pose as an extra hypothesis.
 
@@ -139,7 +143,7 @@ class LabelerConfig:
     iterations_round2: int = 2
     alpha: float = 0.7
     boot: BootConfig = field(default_factory=BootConfig)
-    #: a lost chain of groups (an arm) is searched every this many frames (staggered): ``chains.py``.
+    #: a lost chain of groups (an arm) is searched at most every this many frames: ``chains.py``.
     chain_every: int = 12
     #: longest chain searched (groups: an arm from the clavicle is 4).
     chain_max_groups: int = 4
@@ -884,13 +888,18 @@ class Labeler:
         all been unseen for ``reacq_after_frames``, under a parent group that is seen (or a seen Free
         body), is the top of a chain: it and every group below it. One chain per frame, each every
         ``chain_every`` frames (right after a boot, at once), only when free points lie within its
-        reach. The chain's current labels compete (a finger on a wrist marker's point, an elbow booted
-        on the shoulder's point); the search's labeling replaces them when it scores better by
-        ``chain_margin_mm2``. The residual a marker may keep (``ChainConfig.miss_mm``, ``accept_mm``)
-        scales with the subject's fit RMS (``chain_rms_factor``): a simulated subject fitting to 1 mm
-        takes no point 30 mm off, a real one whose file is 20–40 mm off its body has to. Found markers
-        start with their found residual as their residual history, so that they keep their labels.
-        Returns the joint state of the accepted fit (fit 2 starts there) or None."""
+        reach. Only for groups never tracked for ``chain_history_frames`` or lost for ``chain_lost_s``,
+        at most ``chain_max_groups`` long, searches that change nothing spacing out (doubling to
+        ``chain_backoff_max_s``). The chain's current labels compete (a finger on a wrist marker's
+        point, an elbow booted on the shoulder's point); the search's labeling replaces them when it
+        scores better by ``chain_margin_mm2`` and drops no label that fits. The residual a marker may
+        keep (its miss cost and acceptance bound) is ``chain_rms_factor`` times its own residual RMS
+        for a tracked marker, times the 90th percentile of the tracked markers' for one never
+        tracked, within [``chain_floor_mm``, ``ChainConfig.miss_mm``]: a simulated subject fitting to
+        1 mm takes no point 30 mm off, a real one whose file is 20–40 mm off its body has to. Found
+        markers start with their found residual as their residual history (and a widened round-1
+        gate), so that they keep their labels. Returns the joint state of the accepted fit (fit 2
+        starts there) or None."""
         cfg = self.config
         if not t.groups or cfg.chain_every <= 0:
             return None
@@ -957,10 +966,8 @@ class Labeler:
             avail = ~taken
             avail[held] = True
             # a marker tracked for a while keeps what its own residual history allows; one (nearly)
-            # never labeled since the boot (an arm the boot could not pose) may sit as far off as
-            # ChainConfig.miss_mm
-            # ... and how far that may be follows what the subject's tracked markers show: their
-            # residual RMS (90th percentile) times chain_rms_factor (a simulated subject: the floor)
+            # never labeled since the boot (an arm the boot could not pose) what the subject's tracked
+            # markers show (their residual RMS, 90th percentile: a simulated subject gets the floor)
             tracked_m = t.seen_frames >= cfg.chain_history_frames
             rms_m = np.sqrt(t.resid_ms)
             model_err = float(np.percentile(rms_m[tracked_m], 90)) if tracked_m.any() else cfg.chain.miss_mm
@@ -1012,10 +1019,12 @@ class Labeler:
     def _audit_swaps(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray) -> FloatArray | None:
         """Two markers of one rigid group whose exchange keeps every distance of the group (a wrist
         pair placed symmetric about the forearm) cannot be told apart by the gates, the rigidity
-        test or the residuals: a half turn of the segment swaps them. While both are labeled, every
-        ``swap_audit_every`` frames (staggered) the exchanged labeling is fitted and scored like a
-        chain hypothesis (``chains.score_labels``: residuals plus the joint prior); it replaces the
-        current one when it scores better by ``chain_margin_mm2``. One pair per frame."""
+        test or the residuals: a half turn of the segment swaps them. While both are labeled (right
+        after a chain search placed them; else every ``swap_audit_every`` frames, staggered, and when
+        both come back, but only if the current fit turns the pair's joints ``swap_doubt_sd2`` or more
+        from their mean) both labelings are fitted from the segment's reference state and scored like
+        chain hypotheses (``chains.score_labels``: residuals plus the joint prior); the exchange
+        replaces the current one when it scores better by ``chain_margin_mm2``. One pair per frame."""
         cfg = self.config
         if not t.swap_pairs or cfg.swap_audit_every <= 0:
             return None

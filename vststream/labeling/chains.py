@@ -8,22 +8,25 @@ model that is 20–40 mm off its subject (an uncalibrated or roughly calibrated 
 the predicted markers out of every gate. This search walks the chain from its anchored end
 (proximal first): for each segment in turn, the points on the shell about its joint centre (as
 the best chains found so far place it) are candidates, a segment with several markers keeps only
-candidate tuples whose distances match its rigid body, and every hypothesis is scored by a fit of
-the whole subject with the hypothesis added. The ``beam`` best partial labelings go on to the next
-segment. Score = sum of squared residuals over all labeled markers (each capped at
-``cap_mm``), plus ``miss_mm``² per chain marker left unlabeled: a marker is worth labeling when
-its residual, and what it does to the rest of the fit, stays under ``miss_mm``.
+candidate tuples (of two markers at least) whose distances match its rigid body, a segment is
+labeled only in states that labeled its parent (a foot never takes a shank's points), and every
+hypothesis is scored by a fit of the whole subject with the hypothesis added, from a warm start
+with the segment's joint turned towards its candidates (``_swing``). The ``beam`` best partial
+labelings go on to the next segment. Score = sum of squared residuals over all labeled markers
+(each capped at ``cap_mm``), plus each unlabeled chain marker's miss cost squared (``miss_mm``,
+per marker from the labeler): a marker is worth labeling when its residual, and what it does to
+the rest of the fit, stays under its miss cost.
 
-The result is taken when every labeled chain marker ends within ``accept_mm`` of its model
-marker and no labeling of the chain with a *different set of points* scores within
-``distinct_mm2`` of it (two candidate points for one hand: ambiguous, nothing is taken). Labelings
-that permute the same points (two wrist markers swapped) are told apart by the score alone: the
-fit with the joint prior is the only thing that can tell them, and it is what ``search_segment``
-would otherwise refuse as ambiguous.
+The result is taken when every labeled chain marker ends within its bound (``accept_mm`` and its
+miss cost) and no labeling of the chain with a *different set of points* scores within
+``distinct_mm2`` of it (two candidate points for one hand: ambiguous, nothing is taken).
+Labelings of the same points in another order (two wrist markers exchanged) that score within
+``distinct_mm2`` of each other are decided by the joint prior (``prior_mm2``): the forearm turned
+less from its mean. The prior never decides whether to label.
 
 Cost: one fit (≈ 50 µs + 20 µs per iteration on the demo model) per hypothesis, at most
-``beam × (max_hypotheses + 1)`` per segment of the chain; the labeler runs it for a lost chain
-every few frames only.
+``beam × (max_hypotheses + 1)`` per segment of the chain: 0.1–7 ms a search on this machine. The
+labeler runs it for limbs lost for good only (``Labeler._search_lost_chains``).
 """
 
 from __future__ import annotations

@@ -175,7 +175,10 @@ async def test_udp_junk_flood_at_the_source(live: tuple[DaemonProcess, int]) -> 
     rng = os.urandom
     sent = 0
     for i in range(20_000):
-        payload = rng(1 + i % 700) if i % 3 else b"VSTM\x01\x00" + rng(30)
+        # the right magic and version with a body whose length fits no point count (20-byte header,
+        # 16-byte points): a 36-byte body of random bytes was a *valid* one-point frame whenever its
+        # random count read 1 (1 in 65 536 packets, ~10 % of runs), and a valid frame is a frame
+        payload = rng(1 + i % 700) if i % 3 else b"VSTM\x01\x00" + rng(31)
         try:
             sock.sendto(payload, ("127.0.0.1", src_port))
             sent += 1

@@ -199,22 +199,31 @@ class PhasedEcho(EchoProcessor):
 async def test_auto_processing_runs_cheap_frames_on_the_loop_and_slow_ones_in_the_worker() -> None:
     out = Collect()
     # the first 3 calls are slow (a boot), then cheap, then one slow call in the middle
-    proc = PhasedEcho(SKEL, slow_calls={0, 1, 2, 25})
+    # slow calls sleep 60 ms against a 25 ms budget: a cheap call stays far below it even when the
+    # machine is busy (with a 2 ms budget a descheduled cheap call went to the worker now and then)
+    proc = PhasedEcho(SKEL, slow_calls={0, 1, 2, 25}, slow_s=0.06)
     reg = Registry()
     pipe = Pipeline(
-        sources=[SourceSlot(url="list://a", factory=lambda: ListSource(_frames(60), gap_s=0.008))],
+        sources=[SourceSlot(url="list://a", factory=lambda: ListSource(_frames(150), gap_s=0.008))],
         routes=[Route(sources=(0,), processor=proc)], publishers=[out], metrics=reg, restart_sources=False,
         processing="auto",
     )
-    pipe.inline_budget_us = 2000  # the slow calls sleep 5 ms
+    pipe.inline_budget_us = 25_000
     loop_thread = threading.get_ident()
-    await _run(pipe, 1.5)
+    await _run(pipe, 2.5)
     t = proc.threads
     assert len(t) == len(out.frames) >= 40
-    # the stream starts in the worker; the first cheap frame there brings the next ones onto the loop
-    assert all(x != loop_thread for x in t[:4]) and t[4] == loop_thread
-    # call 25 was slow on the loop: call 26 went to the worker, call 27 (after a cheap 26) is back
-    assert t[25] == loop_thread and t[26] != loop_thread and t[27] == loop_thread
+    # the stream starts in the worker (the slow calls 0-2 and the first cheap one, 3); a cheap frame
+    # there brings the next ones onto the loop. Which frame is the first on the loop depends on when
+    # the worker's answer reaches the loop against the next frame's arrival (a loaded machine can
+    # make it one or two frames later), so: within three frames, and on the loop from then on
+    assert all(x != loop_thread for x in t[:4])
+    first = next(i for i, x in enumerate(t) if x == loop_thread)
+    assert 4 <= first <= 9, t[:12]
+    assert all(x == loop_thread for x in t[first:26])
+    # call 25 was slow on the loop: call 26 went to the worker, and the stream comes back
+    assert t[26] != loop_thread
+    assert any(x == loop_thread for x in t[27:33])
     assert reg.get("vststream_frames_inline_total") == sum(1 for x in t if x == loop_thread)
     for f, x in zip(out.frames, t, strict=True):
         # frames through the worker carry the two thread hand-overs as stages

@@ -447,18 +447,33 @@ class Pipeline:
                 return
             if await self._skip_stale(r_i, frame, ch):
                 continue
-            t_start = now_us()
-            try:
-                pose = proc.process(frame)
-            except Exception:
-                self._process_failed(frame)
-                continue
-            t_done = now_us()
-            self.frames_inline += 1
-            self._processed(frame, pose, t_start, t_start, t_done, t_done)
+            self._run_inline(proc, frame)
             if len(ch):
                 # a frame is already waiting: let the sockets and relays run before it
                 await asyncio.sleep(0)
+
+    def _run_inline(self, proc: Processor, frame: MarkerFrame) -> int | None:
+        """Label + solve one frame on the event loop and publish it; its cost (µs), None if it failed."""
+        t_start = now_us()
+        try:
+            pose = proc.process(frame)
+        except Exception:
+            self._process_failed(frame)
+            return None
+        t_done = now_us()
+        self.frames_inline += 1
+        self._processed(frame, pose, t_start, t_start, t_done, t_done)
+        return t_done - t_start
+
+    def _next_fresh(self, r_i: int, ch: LatestChannel[MarkerFrame]) -> MarkerFrame | None:
+        """The frame waiting in the route's channel, skipping (and counting) stale ones while a newer
+        one waits behind them; None when nothing waits."""
+        nxt = ch.get_nowait()
+        while nxt is not None and len(ch) and self._stale(r_i, nxt):
+            self.dropped_process += 1
+            self.dropped_stale += 1
+            nxt = ch.get_nowait()
+        return nxt
 
     async def _process_threaded(self, r_i: int, executor: ThreadPoolExecutor, *, auto: bool) -> None:
         """Label + solve in the route's worker thread. The next frame is handed to the worker
@@ -490,16 +505,10 @@ class Pipeline:
                     if await self._skip_stale(r_i, frame, ch):
                         continue
                     if inline and not lock.locked():
-                        t_start = now_us()
-                        try:
-                            pose = proc.process(frame)
-                        except Exception:
-                            self._process_failed(frame)
+                        cost = self._run_inline(proc, frame)
+                        if cost is None:
                             continue
-                        t_end = now_us()
-                        self.frames_inline += 1
-                        self._processed(frame, pose, t_start, t_start, t_end, t_end)
-                        if t_end - t_start > budget:
+                        if cost > budget:
                             inline = False
                         if len(ch):
                             await asyncio.sleep(0)  # let the sockets run before the next frame
@@ -516,11 +525,7 @@ class Pipeline:
                 if auto:
                     inline = t_end - t_start <= budget
                 if not inline:
-                    nxt = ch.get_nowait()
-                    while nxt is not None and len(ch) and self._stale(r_i, nxt):
-                        self.dropped_process += 1
-                        self.dropped_stale += 1
-                        nxt = ch.get_nowait()
+                    nxt = self._next_fresh(r_i, ch)
                     if nxt is not None:
                         pending = submit(nxt)
                 self._processed(frame, pose, t_submit, t_start, t_end, t_back)
@@ -558,11 +563,7 @@ class Pipeline:
                     continue
                 t_back = now_us()
                 if not lock.locked():
-                    nxt = ch.get_nowait()
-                    while nxt is not None and len(ch) and self._stale(r_i, nxt):
-                        self.dropped_process += 1
-                        self.dropped_stale += 1
-                        nxt = ch.get_nowait()
+                    nxt = self._next_fresh(r_i, ch)
                     if nxt is not None:
                         pending = (nxt, now_us(), proc.submit(nxt))
                 self._processed(frame, pose, t_submit, t_start, t_end, t_back)

@@ -229,6 +229,7 @@ class _Track:
     #: marker pairs of one rigid group whose exchange keeps the group's distances, with the
     #: segments whose joint prior scores them (the group's and its parent's): ``_audit_swaps``
     swap_pairs: list[tuple[int, int, IntArray]] = field(default_factory=list)
+    swap_priors: list[tuple[IntArray, FloatArray, FloatArray]] = field(default_factory=list)  # chains.prior_dofs
     swap_due: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (P,) audit at once
     swap_a: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (P,) the pairs' markers
     swap_b: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
@@ -388,6 +389,7 @@ class Labeler:
             vouched=np.zeros(m, dtype=bool),
             swap_pairs=pairs,
             subtree_dofs=_subtree_dofs(skel),
+            swap_priors=[prior_dofs(skel, segs) for _, _, segs in pairs],
             swap_due=np.zeros(len(pairs), dtype=bool),
             swap_a=np.array([a for a, _, _ in pairs], dtype=np.int64),
             swap_b=np.array([b for _, b, _ in pairs], dtype=np.int64),
@@ -1036,7 +1038,7 @@ class Labeler:
             a, b, segs = t.swap_pairs[k]
             placed = bool(t.swap_due[k])
             t.swap_due[k] = False
-            prior = prior_dofs(t.skel, segs)
+            prior = t.swap_priors[k]
             if not placed and prior_cost(fit, prior, cfg.chain) < cfg.swap_doubt_sd2 * cfg.chain.prior_mm2:
                 return None  # the pair's joints sit near their mean: nothing to doubt, no fit spent
             ts = time.perf_counter_ns()

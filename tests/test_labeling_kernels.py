@@ -17,6 +17,8 @@ from vststream.kinematics import Skeleton, forward
 from vststream.labeling.assign import CHI2_3_999, _build_numba, _finish_numba, _finish_numpy, assign
 from vststream.labeling.kernels import (
     nb_group_selection,
+    nb_lone_labels,
+    nb_mirrored,
     nb_pairwise_sum,
     nb_rigid_consistency,
     nb_round2_sigma,
@@ -243,7 +245,7 @@ def test_tight_and_round2_sigma_numba_equal_numpy(skel: Skeleton) -> None:
         np.testing.assert_array_equal(got, want)
 
 
-def test_group_selection_numba_equals_numpy(skel: Skeleton) -> None:
+def _group_tables(skel: Skeleton) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     from vststream.labeling.reacquire import rigid_groups
 
     groups = rigid_groups(skel)
@@ -252,25 +254,74 @@ def test_group_selection_numba_equals_numpy(skel: Skeleton) -> None:
         gmask[g, gm] = True
     starts = np.cumsum([0] + [gm.size for _, gm in groups]).astype(np.int64)
     members = np.concatenate([gm for _, gm in groups] + [np.zeros(0, dtype=np.int64)]).astype(np.int64)
+    return gmask, starts, members
+
+
+def test_group_selection_numba_equals_numpy(skel: Skeleton) -> None:
+    """``nb_group_selection`` against the (G, M) mask code it replaced in ``_search_lost_segments``."""
+    gmask, starts, members = _group_tables(skel)
     rng = np.random.default_rng(17)
-    picked = 0
-    for fi in range(80):
+    picked = mirrors = 0
+    for fi in range(120):
         st = _state(skel, rng)
         miss, lab = st["miss"], st["lab"]
+        eager = fi % 7 == 0
         gmin = np.where(gmask, miss[None, :], 10**9).min(axis=1)
         n_lab = (gmask & (lab >= 0)[None, :]).sum(axis=1)
         size = gmask.sum(axis=1)
-        lost = gmin >= 3
-        ar = fi + np.arange(len(groups))
-        lost &= (gmin < 24) | (ar % 3 == 0)
-        audit = (n_lab > 0) & (n_lab < size) & (size >= 2) & (ar % 12 == 0)
-        sel = np.flatnonzero(lost | audit)
-        s2, l2, n2 = nb_group_selection(starts, members, miss, lab, fi, 3, 24, 3, 12)
-        np.testing.assert_array_equal(s2, sel)
+        ar = fi + np.arange(gmask.shape[0])
+        lost = (gmin >= 3) & ((gmin < 24) | (ar % 3 == 0))
+        due = (ar % 12 == 0) | eager
+        audit = (n_lab > 0) & (n_lab < size) & (size >= 2) & due
+        mirror = due & (n_lab >= 3) & ~lost
+        l2, a2, m2, n2 = nb_group_selection(starts, members, miss, lab, fi, 3, 24, 3, 12, eager)
         np.testing.assert_array_equal(l2, lost)
+        np.testing.assert_array_equal(a2, audit)
+        np.testing.assert_array_equal(m2, mirror)
         np.testing.assert_array_equal(n2, n_lab)
-        picked += sel.size
-    assert picked > 0
+        picked += int((lost | audit).sum())
+        mirrors += int(mirror.sum())
+    assert picked > 0 and mirrors > 0
+
+
+def test_lone_labels_numba_equals_numpy(skel: Skeleton) -> None:
+    gmask, starts, members = _group_tables(skel)
+    rng = np.random.default_rng(23)
+    found = 0
+    for _ in range(200):
+        lab = np.where(rng.random(skel.n_markers) < rng.uniform(0.05, 0.9), np.arange(skel.n_markers), -1)
+        lab = lab.astype(np.int64)
+        exclude = int(rng.integers(0, gmask.shape[0]))
+        n_lab = (gmask & (lab >= 0)[None, :]).sum(axis=1)
+        one = n_lab == 1
+        one[exclude] = False
+        want = np.flatnonzero(gmask[one].any(axis=0) & (lab >= 0)) if one.any() else np.zeros(0, dtype=np.int64)
+        got = nb_lone_labels(starts, members, lab, exclude)
+        np.testing.assert_array_equal(got, want)
+        found += got.size
+    assert found > 0
+
+
+def test_mirror_kernel_equals_numpy() -> None:
+    """``nb_mirrored`` gives ``reacquire.mirrored``'s answer on turned, mirrored and flat groups."""
+    from vststream.geometry.rotations import helical_to_matrix
+    from vststream.labeling.reacquire import CHIRAL_MIN, mirrored
+
+    rng = np.random.default_rng(29)
+    answers = set()
+    for trial in range(400):
+        k = int(rng.integers(3, 7))
+        rel_m = rng.normal(0.0, 60.0, (k, 3))
+        if trial % 5 == 0:
+            rel_m[:, 2] *= 1e-3  # nearly flat: no triple is chiral enough
+        rot = helical_to_matrix(rng.normal(0.0, 1.5, 3))
+        rel_p = rel_m @ rot.T + rng.normal(0.0, 2.0, (k, 3))
+        if trial % 2:
+            rel_p[:, 0] *= -1.0  # a mirror image
+        want = mirrored(rel_m, rel_p)
+        assert nb_mirrored(np.ascontiguousarray(rel_m), np.ascontiguousarray(rel_p), CHIRAL_MIN) == want
+        answers.add(want)
+    assert answers == {True, False}
 
 
 def test_segment_search_kernel_matches_the_python_enumeration() -> None:

@@ -15,8 +15,11 @@ For ``labeler.py`` (one compiled call instead of 5–20 small numpy calls each):
   ``update_state_numpy`` is its reference.
 - ``nb_rigid_consistency``: ``Labeler._rigid_consistency`` (``rigid_consistency_numpy``).
 - ``nb_tight_sigma`` / ``nb_round2_sigma``: ``Labeler._tight_sigma`` / ``_round2_sigma``.
-- ``nb_group_selection``: the groups ``Labeler._search_lost_segments`` searches this frame
-  (groups as ``group_start`` / ``group_members`` instead of the (G, M) ``group_mask``).
+- ``nb_group_selection`` / ``nb_lone_labels``: the groups ``Labeler._search_lost_segments`` looks
+  at this frame, and the lone labels of ``Labeler._lone_labels`` (groups as ``group_start`` /
+  ``group_members`` instead of the (G, M) ``group_mask``).
+- ``nb_mirrored`` / ``nb_shell``: ``reacquire.mirrored`` and the shell test of
+  ``reacquire.search_segment``.
 - ``nb_pairwise_sum``: numpy's pairwise summation order, so means equal numpy's bit for bit.
 
 Inputs are float64 / int64 / bool C-contiguous arrays; in-place outputs are arrays the caller owns.
@@ -403,18 +406,21 @@ def nb_round2_sigma(
 @njit
 def nb_group_selection(
     group_start: IntArray, group_members: IntArray, miss: IntArray, lab: IntArray, frame_index: int,
-    reacq_after_frames: int, long_lost_frames: int, long_lost_every: int, audit_frames: int,
-) -> tuple[IntArray, BoolArray, IntArray]:  # pragma: no cover - compiled
-    """The groups ``Labeler._search_lost_segments`` searches this frame: (sel, lost (G,), n_lab (G,)).
+    reacq_after_frames: int, long_lost_frames: int, long_lost_every: int, audit_frames: int, eager: bool,
+) -> tuple[BoolArray, BoolArray, BoolArray, IntArray]:  # pragma: no cover - compiled
+    """The groups ``Labeler._search_lost_segments`` looks at this frame: (lost, audit, check_mirror,
+    n_lab), each (G,).
 
     Group g's markers are group_members[group_start[g] : group_start[g + 1]]. Lost: all unseen
     for reacq_after_frames (if unseen for long_lost_frames or more, only on every long_lost_every-th
-    frame, staggered); audited: partly labeled, size >= 2, every audit_frames-th frame (staggered)."""
+    frame, staggered); audited: partly labeled, size >= 2, every audit_frames-th frame (staggered);
+    mirror-checked: three or more labeled, not lost, on the audit frames. ``eager`` (right after a
+    boot): every frame is an audit frame."""
     ng = group_start.shape[0] - 1
     lost = np.zeros(ng, dtype=np.bool_)
+    audit = np.zeros(ng, dtype=np.bool_)
+    mirror = np.zeros(ng, dtype=np.bool_)
     n_lab = np.zeros(ng, dtype=np.int64)
-    sel = np.empty(ng, dtype=np.int64)
-    n_sel = 0
     every = max(long_lost_every, 1)
     aud = max(audit_frames, 1)
     for g in range(ng):
@@ -428,13 +434,93 @@ def nb_group_selection(
                 nl += 1
         size = group_start[g + 1] - group_start[g]
         n_lab[g] = nl
+        due = eager or (frame_index + g) % aud == 0
         lo = gmin >= reacq_after_frames and (gmin < long_lost_frames or (frame_index + g) % every == 0)
         lost[g] = lo
-        audit = nl > 0 and nl < size and size >= 2 and (frame_index + g) % aud == 0
-        if lo or audit:
-            sel[n_sel] = g
-            n_sel += 1
-    return sel[:n_sel].copy(), lost, n_lab
+        audit[g] = nl > 0 and nl < size and size >= 2 and due
+        mirror[g] = due and nl >= 3 and not lo
+    return lost, audit, mirror, n_lab
+
+
+@njit
+def nb_lone_labels(group_start: IntArray, group_members: IntArray, lab: IntArray,
+                   exclude: int) -> IntArray:  # pragma: no cover - compiled
+    """``Labeler._lone_labels``: the labeled markers (sorted) of every group other than ``exclude``
+    that has exactly one labeled marker."""
+    keep = np.zeros(lab.shape[0], dtype=np.bool_)
+    for g in range(group_start.shape[0] - 1):
+        if g == exclude:
+            continue
+        nl = 0
+        last = -1
+        for j in range(group_start[g], group_start[g + 1]):
+            if lab[group_members[j]] >= 0:
+                nl += 1
+                last = group_members[j]
+        if nl == 1:
+            keep[last] = True
+    return np.flatnonzero(keep).astype(np.int64)
+
+
+@njit
+def _det3(a: FloatArray, i: int, j: int, k: int) -> float:  # pragma: no cover - compiled
+    d: float = (a[i, 0] * (a[j, 1] * a[k, 2] - a[j, 2] * a[k, 1])
+            - a[i, 1] * (a[j, 0] * a[k, 2] - a[j, 2] * a[k, 0])
+            + a[i, 2] * (a[j, 0] * a[k, 1] - a[j, 1] * a[k, 0]))
+    return d
+
+
+@njit
+def nb_mirrored(rel_m: FloatArray, rel_p: FloatArray, chiral_min: float) -> bool:  # pragma: no cover - compiled
+    """``reacquire.mirrored``: whether points (K, 3) about the joint centre are a mirror image of
+    the model's (K, 3), by the handedness of the model's widest triple (cofactor determinants)."""
+    k = rel_m.shape[0]
+    best = 0.0
+    sign = 0.0
+    for a in range(k):
+        na = np.sqrt(rel_m[a, 0] ** 2 + rel_m[a, 1] ** 2 + rel_m[a, 2] ** 2)
+        for b in range(a + 1, k):
+            nb = np.sqrt(rel_m[b, 0] ** 2 + rel_m[b, 1] ** 2 + rel_m[b, 2] ** 2)
+            for c in range(b + 1, k):
+                nc = np.sqrt(rel_m[c, 0] ** 2 + rel_m[c, 1] ** 2 + rel_m[c, 2] ** 2)
+                det_m = _det3(rel_m, a, b, c)
+                scale = na * nb * nc
+                if scale > 0 and abs(det_m) / scale > max(best, chiral_min):
+                    best = abs(det_m) / scale
+                    sign = det_m * _det3(rel_p, a, b, c)
+    return sign < 0
+
+
+@njit
+def nb_shell(centre: FloatArray, model: FloatArray, points: FloatArray, available: BoolArray, tol_mm: float,
+             cos_min: float) -> tuple[IntArray, BoolArray, bool]:  # pragma: no cover - compiled
+    """``reacquire.search_segment``'s candidate test: (idx, shell, any). idx = the available points'
+    indices; shell (K, len(idx)): point idx[i] lies within ``tol_mm`` of the sphere of model
+    marker j's radius about ``centre`` and within the angle of cosine ``cos_min`` of its
+    direction (a marker at the centre takes any direction)."""
+    k = model.shape[0]
+    idx = np.flatnonzero(available).astype(np.int64)
+    n = idx.shape[0]
+    shell = np.zeros((k, n), dtype=np.bool_)
+    found = False
+    for j in range(k):
+        mx = model[j, 0] - centre[0]
+        my = model[j, 1] - centre[1]
+        mz = model[j, 2] - centre[2]
+        rm = np.sqrt(mx * mx + my * my + mz * mz)
+        for i in range(n):
+            p = idx[i]
+            px = points[p, 0] - centre[0]
+            py = points[p, 1] - centre[1]
+            pz = points[p, 2] - centre[2]
+            rp = np.sqrt(px * px + py * py + pz * pz)
+            if not abs(rp - rm) < tol_mm:
+                continue
+            if rm > 1e-6 and not (mx * px + my * py + mz * pz) / max(rm * rp, 1e-9) > cos_min:
+                continue
+            shell[j, i] = True
+            found = True
+    return idx, shell, found
 
 
 @njit

@@ -63,6 +63,9 @@ from vststream.labeling.chains import (
 from vststream.labeling.kernels import (
     nb_chain_bookkeeping,
     nb_chain_due,
+    nb_group_selection,
+    nb_lone_labels,
+    nb_mirrored,
     nb_rigid_consistency,
     nb_round2_sigma,
     nb_swap_due,
@@ -70,7 +73,7 @@ from vststream.labeling.kernels import (
     nb_update_state,
 )
 from vststream.labeling.predict import Predictor, prediction_sigma
-from vststream.labeling.reacquire import cluster_match, mirrored, rigid_groups, search_segment
+from vststream.labeling.reacquire import CHIRAL_MIN, cluster_match, rigid_groups, search_segment
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -808,22 +811,14 @@ class Labeler:
         skel = t.skel
         if not t.groups:
             return
-        gmin = np.where(t.group_mask, t.miss[None, :], 10**9).min(axis=1)
-        n_lab = (t.group_mask & (lab >= 0)[None, :]).sum(axis=1)
-        size = t.group_mask.sum(axis=1)
-        lost = gmin >= cfg.reacq_after_frames
-        # a group hidden for long is searched every ``long_lost_every`` frames (staggered): its return
-        # is found a few ms later, at a fraction of the cost of a search every frame
-        stagger = (self._frame_index + np.arange(len(t.groups))) % max(cfg.long_lost_every, 1) == 0
-        lost &= (gmin < cfg.long_lost_frames) | stagger
-        due = (self._frame_index + np.arange(len(t.groups))) % max(cfg.audit_frames, 1) == 0
-        if self._frame_index < t.eager_until:
-            stagger[:] = True  # right after a boot every check runs every frame
-            due[:] = True
-        audit = (n_lab > 0) & (n_lab < size) & (size >= 2) & due
-        # three or more labels with every distance right can still be a mirror image of the group
-        # (two wrist markers swapped): such a group is audited too, with the same stagger
-        check_mirror = due & (n_lab >= 3) & ~lost
+        # lost groups (a group hidden for long is searched every ``long_lost_every`` frames,
+        # staggered: its return is found a few ms later, at a fraction of the cost of a search every
+        # frame); audited ones (partly labeled); and mirror-checked ones: three or more labels with
+        # every distance right can still be a mirror image of the group (two wrist markers swapped).
+        # Right after a boot the audits run every frame.
+        lost, audit, check_mirror, n_lab = nb_group_selection(
+            t.group_start, t.group_members, t.miss, lab, self._frame_index, cfg.reacq_after_frames,
+            cfg.long_lost_frames, cfg.long_lost_every, cfg.audit_frames, self._frame_index < t.eager_until)
         if not (lost | audit | check_mirror).any():
             return
         seg_R = np.asarray(fit.seg2world_R, dtype=np.float64)
@@ -840,7 +835,7 @@ class Labeler:
             s, sm = t.groups[int(g)]
             ok = lab[sm] >= 0
             c = centre_of(s)
-            flip[g] = mirrored(model[sm][ok] - c, points[lab[sm][ok]] - c)
+            flip[g] = nb_mirrored(model[sm][ok] - c, points[lab[sm][ok]] - c, CHIRAL_MIN)
         sel = np.flatnonzero(lost | audit | flip)
         for g in sel:
             s, sm = t.groups[int(g)]
@@ -1068,13 +1063,7 @@ class Labeler:
     def _lone_labels(self, t: _Track, lab: IntArray, *, exclude: int) -> IntArray:
         """Markers that are the only labeled one of their rigid group (group ``exclude`` left out):
         labels no rigid distance confirms (a one-marker group's label never has one)."""
-        n_lab = (t.group_mask & (lab >= 0)[None, :]).sum(axis=1)
-        one = n_lab == 1
-        one[exclude] = False
-        if not one.any():
-            return np.zeros(0, dtype=np.int64)
-        mk = t.group_mask[one].any(axis=0) & (lab >= 0)
-        return np.flatnonzero(mk).astype(np.int64)
+        return nb_lone_labels(t.group_start, t.group_members, lab, exclude)
 
     def _rigid_consistency(self, t: _Track, lab: IntArray, points: FloatArray) -> None:
         if t.pair_a.size == 0:

@@ -22,6 +22,7 @@ import numpy as np
 import numpy.typing as npt
 
 from vststream.kinematics.tree import JointType, Skeleton
+from vststream.labeling.kernels import nb_segment_combos, nb_shell
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -52,23 +53,37 @@ def search_segment(
     model: the markers' predicted positions (their distances to ``centre`` are the radii).
     single_max_mm: a one-marker segment's only shell candidate must also lie this close to its
     prediction (a shell alone is a weak test). Returns None when nothing consistent (and
-    unambiguous) is found. backend: "numba" enumerates the labelings in a compiled kernel
-    (``kernels.nb_segment_combos``, the same order and tests), "numpy" in Python (the reference).
+    unambiguous) is found. backend: "numba" tests the shells and enumerates the labelings in
+    compiled kernels (``kernels.nb_shell``, ``nb_segment_combos``: the same order and tests),
+    "numpy" in Python (the reference).
     """
     k = model.shape[0]
-    idx = np.flatnonzero(available)
-    if k == 0 or idx.size == 0:
+    if k == 0:
         return None
-    pts = points[idx]
-    rel_m = model - centre
-    r_m = np.linalg.norm(rel_m, axis=1)
-    rel_p = pts - centre
-    r_p = np.linalg.norm(rel_p, axis=1)
-    shell = np.abs(r_p[None, :] - r_m[:, None]) < tol_mm  # (K, N)
-    cosang = (rel_m @ rel_p.T) / np.maximum(r_m[:, None] * r_p[None, :], 1e-9)
-    shell &= (cosang > np.cos(max_angle_rad)) | (r_m[:, None] <= 1e-6)
-    if not shell.any():
-        return None
+    if backend == "numba":
+        idx, shell, any_shell = nb_shell(
+            np.ascontiguousarray(centre, dtype=np.float64), np.ascontiguousarray(model, dtype=np.float64),
+            np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(available, dtype=np.bool_),
+            float(tol_mm), float(np.cos(max_angle_rad)))
+        if not any_shell:
+            return None
+        pts = points[idx]
+        rel_m = model - centre
+        rel_p = pts - centre
+    else:
+        idx = np.flatnonzero(available)
+        if idx.size == 0:
+            return None
+        pts = points[idx]
+        rel_m = model - centre
+        r_m = np.linalg.norm(rel_m, axis=1)
+        rel_p = pts - centre
+        r_p = np.linalg.norm(rel_p, axis=1)
+        shell = np.abs(r_p[None, :] - r_m[:, None]) < tol_mm  # (K, N)
+        cosang = (rel_m @ rel_p.T) / np.maximum(r_m[:, None] * r_p[None, :], 1e-9)
+        shell &= (cosang > np.cos(max_angle_rad)) | (r_m[:, None] <= 1e-6)
+        if not shell.any():
+            return None
     cands: list[list[int]] = []
     for j in range(k):
         c = np.flatnonzero(shell[j])
@@ -89,8 +104,6 @@ def search_segment(
     dm = np.linalg.norm(model[:, None, :] - model[None, :, :], axis=2)
     found: list[tuple[int, float, tuple[int, ...]]] = []
     if backend == "numba":
-        from vststream.labeling.kernels import nb_segment_combos
-
         width = max(len(cl) for cl in cands)
         table = np.full((k, width), -1, dtype=np.int64)
         for j, cl in enumerate(cands):

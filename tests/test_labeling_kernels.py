@@ -20,10 +20,12 @@ from vststream.labeling.kernels import (
     nb_lone_labels,
     nb_mirrored,
     nb_pairwise_sum,
+    nb_rigid_check,
     nb_rigid_consistency,
     nb_round2_sigma,
     nb_tight_sigma,
     nb_update_state,
+    rigid_check_numpy,
     rigid_consistency_numpy,
     update_state_numpy,
 )
@@ -356,3 +358,29 @@ def test_segment_search_kernel_matches_the_python_enumeration() -> None:
             np.testing.assert_array_equal(a, b)
             answered += 1
     assert answered > 100  # most trials find the segment (the comparison is not vacuous)
+
+
+def test_rigid_check_numba_equals_numpy(skel: Skeleton) -> None:
+    """``nb_rigid_check`` drops the same re-acquired labels as the numpy code it replaced, on
+    poses with some points moved off their markers (broken distances) and lone markers."""
+    rng = np.random.default_rng(31)
+    seg_markers = [np.flatnonzero(skel.marker_segment == s).astype(np.int64) for s in range(skel.n_segments)]
+    dropped = kept = 0
+    for _ in range(150):
+        m = skel.n_markers
+        pts = forward(skel, skel.zero_state()).markers[0] + rng.normal(0.0, 2.0, (m, 3))
+        moved = rng.random(m) < 0.2
+        pts[moved] += rng.normal(0.0, 25.0, (int(moved.sum()), 3))
+        lab = np.where(rng.random(m) < 0.7, np.arange(m), -1).astype(np.int64)
+        new = np.flatnonzero((lab >= 0) & (rng.random(m) < 0.4)).astype(np.int64)
+        pred = pts[lab[new]] + rng.normal(0.0, 8.0, (new.size, 3))
+        tight = rng.uniform(1.0, 6.0, new.size)
+        resid_ms = rng.uniform(0.5, 200.0, m)
+        a, b = lab.copy(), lab.copy()
+        nb_rigid_check(a, pts, new, pred, tight, skel.marker_segment, skel.marker_local, resid_ms, 16.27, 10.0)
+        rigid_check_numpy(b, pts, new, pred, tight, seg_markers, skel.marker_segment, skel.marker_local, resid_ms,
+                          16.27, 10.0)
+        np.testing.assert_array_equal(a, b)
+        dropped += int(((a < 0) & (lab >= 0)).sum())
+        kept += int((a[new] >= 0).sum())
+    assert dropped > 0 and kept > 0

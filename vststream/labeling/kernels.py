@@ -14,6 +14,7 @@ For ``labeler.py`` (one compiled call instead of 5–20 small numpy calls each):
   re-acquired, residual history, miss counters, fit RMS, frozen masks for the predictor);
   ``update_state_numpy`` is its reference.
 - ``nb_rigid_consistency``: ``Labeler._rigid_consistency`` (``rigid_consistency_numpy``).
+- ``nb_rigid_check``: ``Labeler._rigid_check`` (``rigid_check_numpy``).
 - ``nb_tight_sigma`` / ``nb_round2_sigma``: ``Labeler._tight_sigma`` / ``_round2_sigma``.
 - ``nb_group_selection`` / ``nb_lone_labels``: the groups ``Labeler._search_lost_segments`` looks
   at this frame, and the lone labels of ``Labeler._lone_labels`` (groups as ``group_start`` /
@@ -521,6 +522,84 @@ def nb_shell(centre: FloatArray, model: FloatArray, points: FloatArray, availabl
             shell[j, i] = True
             found = True
     return idx, shell, found
+
+
+@njit
+def _median(v: FloatArray) -> float:  # pragma: no cover - compiled
+    """numpy's median of a non-empty vector (the middle value, or the mean of the middle two)."""
+    w = np.sort(v)
+    n = w.shape[0]
+    h = n // 2
+    if n % 2:
+        return float(w[h])
+    return float((w[h - 1] + w[h]) / 2.0)
+
+
+@njit
+def nb_rigid_check(
+    lab: IntArray, points: FloatArray, new: IntArray, pred: FloatArray, tight: FloatArray, marker_segment: IntArray,
+    marker_local: FloatArray, resid_ms: FloatArray, gate_chi2: float, rigid_tol_mm: float,
+) -> None:  # pragma: no cover - compiled
+    """``Labeler._rigid_check``, in place on lab: each re-acquired marker new[k] (in order) is
+    dropped when the median error of its distances to the other labeled markers of its segment
+    exceeds max(rigid_tol_mm, 3·sqrt(median of their mean-square residuals)); alone on its
+    segment, when it lies outside the tight gate (sigma tight[k]) about its prediction pred[k]."""
+    m = lab.shape[0]
+    errs = np.empty(m)
+    rms = np.empty(m)
+    for k in range(new.shape[0]):
+        mk = new[k]
+        s = marker_segment[mk]
+        pm = lab[mk]
+        n = 0
+        for o in range(m):
+            if o == mk or marker_segment[o] != s or lab[o] < 0:
+                continue
+            po = lab[o]
+            dx = points[pm, 0] - points[po, 0]
+            dy = points[pm, 1] - points[po, 1]
+            dz = points[pm, 2] - points[po, 2]
+            ex = marker_local[mk, 0] - marker_local[o, 0]
+            ey = marker_local[mk, 1] - marker_local[o, 1]
+            ez = marker_local[mk, 2] - marker_local[o, 2]
+            errs[n] = abs(np.sqrt(dx * dx + dy * dy + dz * dz) - np.sqrt(ex * ex + ey * ey + ez * ez))
+            rms[n] = resid_ms[o]
+            n += 1
+        if n == 0:
+            dx = points[pm, 0] - pred[k, 0]
+            dy = points[pm, 1] - pred[k, 1]
+            dz = points[pm, 2] - pred[k, 2]
+            if (dx * dx + dy * dy + dz * dz) / (tight[k] * tight[k]) >= gate_chi2:
+                lab[mk] = -1
+            continue
+        tol = max(rigid_tol_mm, 3.0 * np.sqrt(_median(rms[:n])))
+        if _median(errs[:n]) > tol:
+            lab[mk] = -1
+
+
+def rigid_check_numpy(
+    lab: IntArray, points: FloatArray, new: IntArray, pred: FloatArray, tight: FloatArray, seg_markers: list[IntArray],
+    marker_segment: IntArray, marker_local: FloatArray, resid_ms: FloatArray, gate_chi2: float, rigid_tol_mm: float,
+) -> None:
+    """Reference of ``nb_rigid_check`` (the numpy code of ``Labeler._rigid_check``)."""
+    for k, mk in enumerate(new):
+        s = int(marker_segment[mk])
+        others = [int(o) for o in seg_markers[s] if o != mk and lab[o] >= 0]
+        if not others:
+            d2 = float(np.sum((points[lab[mk]] - pred[k]) ** 2)) / float(tight[k]) ** 2
+            if d2 >= gate_chi2:
+                lab[mk] = -1  # nothing to check it against and far: the group search decides
+            continue
+        p = points[lab[mk]]
+        errs = [
+            abs(float(np.linalg.norm(p - points[lab[o]])) - float(np.linalg.norm(marker_local[mk] - marker_local[o])))
+            for o in others
+        ]
+        # a segment whose labeled markers already sit X mm off the model (an uncalibrated
+        # thorax) tolerates distance errors of that size in a marker coming back
+        tol = max(rigid_tol_mm, 3.0 * float(np.sqrt(np.median(resid_ms[others]))))
+        if float(np.median(errs)) > tol:
+            lab[mk] = -1
 
 
 @njit

@@ -66,6 +66,7 @@ from vststream.labeling.kernels import (
     nb_group_selection,
     nb_lone_labels,
     nb_mirrored,
+    nb_rigid_check,
     nb_rigid_consistency,
     nb_round2_sigma,
     nb_swap_due,
@@ -698,26 +699,11 @@ class Labeler:
         """Drop re-acquired labels that break their segment's rigid distances; a re-acquired
         marker alone on its segment stays only inside the tight (unwidened) gate."""
         cfg = self.config
-        loc = t.skel.marker_local
-        tight = self._tight_sigma(t, new)
-        for k, mk in enumerate(new):
-            s = int(t.skel.marker_segment[mk])
-            others = [int(o) for o in t.seg_markers[s] if o != mk and lab[o] >= 0]
-            if not others:
-                d2 = float(np.sum((points[lab[mk]] - pred[k]) ** 2)) / float(tight[k]) ** 2
-                if d2 >= cfg.gate_chi2:
-                    lab[mk] = -1  # nothing to check it against and far: the group search decides
-                continue
-            p = points[lab[mk]]
-            errs = [
-                abs(float(np.linalg.norm(p - points[lab[o]])) - float(np.linalg.norm(loc[mk] - loc[o])))
-                for o in others
-            ]
-            # a segment whose labeled markers already sit X mm off the model (an uncalibrated
-            # thorax) tolerates distance errors of that size in a marker coming back
-            tol = max(cfg.rigid_tol_mm, 3.0 * float(np.sqrt(np.median(t.resid_ms[others]))))
-            if float(np.median(errs)) > tol:
-                lab[mk] = -1
+        # a segment whose labeled markers already sit X mm off the model (an uncalibrated thorax)
+        # tolerates distance errors of that size in a marker coming back
+        nb_rigid_check(lab, points, np.ascontiguousarray(new, dtype=np.int64), np.ascontiguousarray(pred),
+                       self._tight_sigma(t, new), t.skel.marker_segment, t.skel.marker_local, t.resid_ms,
+                       float(cfg.gate_chi2), float(cfg.rigid_tol_mm))
 
     def _search_free_children(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray, taken: BoolArray) -> None:
         """A lost Free-jointed child (pyCGM's Thorax, Head: no fixed joint centre) is found by a

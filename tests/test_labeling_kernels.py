@@ -384,3 +384,49 @@ def test_rigid_check_numba_equals_numpy(skel: Skeleton) -> None:
         dropped += int(((a < 0) & (lab >= 0)).sum())
         kept += int((a[new] >= 0).sum())
     assert dropped > 0 and kept > 0
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_assign_splitting_isolated_pairs_keeps_the_optimum(seed: int) -> None:
+    """``assign`` takes uncontested pairs directly and runs scipy on the rest only: the pairing is
+    the one scipy finds on the whole block (no ties here), and its cost is optimal."""
+    from vststream.labeling.assign import _solve
+
+    rng = np.random.default_rng(100 + seed)
+    r = int(rng.integers(1, 60))
+    n = int(rng.integers(1, 90))
+    pred = rng.uniform(-300.0, 300.0, (r, 3))
+    near = pred[rng.integers(0, r, n)] + rng.normal(0.0, rng.uniform(0.5, 20.0), (n, 3))
+    pts = np.where(rng.random((n, 1)) < 0.8, near, rng.uniform(-350.0, 350.0, (n, 3)))
+    sig = rng.uniform(1.0, 12.0, r)
+    _d2, rows, cols, cost = _build_numba(pred, sig, pts, np.arange(n, dtype=np.int64), CHI2_3_999)
+    if rows.size == 0:
+        return
+    ri, ci = linear_sum_assignment(cost)
+    si, sj = _solve(cost, cols.size, CHI2_3_999)
+    assert np.isclose(cost[si, sj].sum(), cost[ri, ci].sum(), rtol=1e-12, atol=0.0)
+    full = dict(zip(ri.tolist(), ci.tolist(), strict=True))
+    split = dict(zip(si.tolist(), sj.tolist(), strict=True))
+    assert split == full
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_lsap_gives_scipys_assignment(seed: int) -> None:
+    """The compiled assignment follows scipy's algorithm step for step: the same columns, ties
+    (small integer costs, duplicated rows, a constant matrix) included."""
+    from vststream.labeling.assign import _lsap
+
+    rng = np.random.default_rng(200 + seed)
+    r = int(rng.integers(1, 25))
+    c = r + int(rng.integers(0, 30))
+    if seed % 4 == 0:
+        cost = rng.integers(0, 4, (r, c)).astype(np.float64)  # many ties
+    elif seed % 4 == 1:
+        cost = np.full((r, c), 2.5)
+    else:
+        cost = rng.uniform(0.0, 100.0, (r, c))
+        cost[rng.random((r, c)) < 0.5] = 1e9
+        if r > 2:
+            cost[1] = cost[0]
+    _, want = linear_sum_assignment(cost)
+    np.testing.assert_array_equal(_lsap(cost), want)

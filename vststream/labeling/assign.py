@@ -1,6 +1,7 @@
 """Gated assignment of predicted markers to observed points.
 
-``assign(pred, sigma, points, ...)`` solves, with ``scipy.optimize.linear_sum_assignment``, the
+``assign(pred, sigma, points, ...)`` solves, with the method of ``scipy.optimize.linear_sum_assignment``
+(compiled here, ``_lsap``), the
 problem "each predicted marker takes at most one point, each point goes to at most one marker,
 cost = squared Mahalanobis distance", with a *missing* option per marker (a dummy column of
 cost ``gate``, so a marker prefers to stay unlabeled over taking a point outside its gate) and
@@ -22,7 +23,6 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 from numba import njit
-from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
 FloatArray = npt.NDArray[np.float64]
@@ -155,6 +155,13 @@ def assign(
     n = points.shape[0]
     if r == 0 or n == 0:
         return _empty(r)
+    if backend == "numba" and n <= DENSE_MAX_POINTS:
+        # the usual frame: one compiled call (dispatching the four kernels cost more than them)
+        avail = np.ones(n, dtype=np.bool_) if available is None else np.ascontiguousarray(available, dtype=np.bool_)
+        out_col, out_d2, amb = _assign_dense(
+            np.ascontiguousarray(pred, dtype=np.float64), np.ascontiguousarray(sigma, dtype=np.float64),
+            np.ascontiguousarray(points, dtype=np.float64), avail, float(gate), float(ratio), float(floor))
+        return Assignment(col=out_col, d2=out_d2, ambiguous=amb)
     if available is None:
         cand = np.arange(n, dtype=np.int64)
     else:
@@ -173,12 +180,176 @@ def assign(
     )
     if rows.size == 0:
         return _empty(r)
-    ri, ci = linear_sum_assignment(cost)
+    ri, ci = _solve(cost, cols.size, float(gate))
     if backend == "numba":
         out_col, out_d2, amb = _finish_numba(cost, ri, ci, rows, cols, cand, r, float(gate), float(ratio), float(floor))
     else:
         out_col, out_d2, amb = _finish_numpy(cost, ri, ci, rows, cols, cand, r, float(gate), float(ratio), float(floor))
     return Assignment(col=out_col, d2=out_d2, ambiguous=amb)
+
+
+@njit(cache=True)
+def _assign_dense(
+    pred: FloatArray, sigma: FloatArray, points: FloatArray, available: BoolArray, gate: float, ratio: float,
+    floor: float,
+) -> tuple[IntArray, FloatArray, BoolArray]:  # pragma: no cover - compiled
+    """``assign`` on a dense cloud in one call: build, solve, finish (the same kernels)."""
+    r = pred.shape[0]
+    cand = np.flatnonzero(available).astype(np.int64)
+    if cand.shape[0] == 0:
+        return np.full(r, -1, dtype=np.int64), np.full(r, np.inf), np.zeros(r, dtype=np.bool_)
+    _d2, rows, cols, cost = _build_numba(pred, sigma, points, cand, gate)
+    if rows.shape[0] == 0:
+        return np.full(r, -1, dtype=np.int64), np.full(r, np.inf), np.zeros(r, dtype=np.bool_)
+    ri, ci = _solve(cost, cols.shape[0], gate)
+    return _finish_numba(cost, ri, ci, rows, cols, cand, r, gate, ratio, floor)
+
+
+@njit(cache=True)
+def _split_isolated(cost: FloatArray, nc: int, gate: float) -> tuple[IntArray, IntArray, IntArray, IntArray, FloatArray]:
+    """The gated graph's isolated pairs (a row whose only gated column has no other gated row),
+    and the rest of the problem: (pair rows, pair columns, rest rows, rest columns, rest cost
+    with its own dummy columns). An isolated pair is a component of its own, and taking it
+    (cost < gate) beats leaving both out (gate), so every optimum contains it."""
+    nr = cost.shape[0]
+    row_n = np.zeros(nr, dtype=np.int64)
+    row_c = np.full(nr, -1, dtype=np.int64)
+    col_n = np.zeros(nc, dtype=np.int64)
+    for a in range(nr):
+        for b in range(nc):
+            if cost[a, b] < gate:
+                row_n[a] += 1
+                row_c[a] = b
+                col_n[b] += 1
+    iso = np.zeros(nr, dtype=np.bool_)
+    col_taken = np.zeros(nc, dtype=np.bool_)
+    n_iso = 0
+    for a in range(nr):
+        if row_n[a] == 1 and col_n[row_c[a]] == 1:
+            iso[a] = True
+            col_taken[row_c[a]] = True
+            n_iso += 1
+    pr = np.empty(n_iso, dtype=np.int64)
+    pc = np.empty(n_iso, dtype=np.int64)
+    rr = np.empty(nr - n_iso, dtype=np.int64)
+    k = 0
+    e = 0
+    for a in range(nr):
+        if iso[a]:
+            pr[k] = a
+            pc[k] = row_c[a]
+            k += 1
+        else:
+            rr[e] = a
+            e += 1
+    rc = np.flatnonzero(~col_taken).astype(np.int64)
+    n_rr = rr.shape[0]
+    n_rc = rc.shape[0]
+    sub = np.full((n_rr, n_rc + n_rr), _BIG)
+    for x in range(n_rr):
+        for y in range(n_rc):
+            sub[x, y] = cost[rr[x], rc[y]]
+        sub[x, n_rc + x] = cost[rr[x], nc + rr[x]]
+    return pr, pc, rr, rc, sub
+
+
+@njit(cache=True)
+def _augment(cost: FloatArray, u: FloatArray, v: FloatArray, path: IntArray, row4col: IntArray,
+             spc: FloatArray, i: int, sr: BoolArray, sc: BoolArray, remaining: IntArray) -> tuple[int, float]:
+    """One shortest augmenting path from row i (``_lsap``): (sink column or -1, its reduced cost)."""
+    nc = cost.shape[1]
+    min_val = 0.0
+    num_remaining = nc
+    for it in range(nc):
+        remaining[it] = nc - it - 1
+    sr[:] = False
+    sc[:] = False
+    spc[:] = np.inf
+    sink = -1
+    while sink == -1:
+        index = -1
+        lowest = np.inf
+        sr[i] = True
+        for it in range(num_remaining):
+            j = remaining[it]
+            r = min_val + cost[i, j] - u[i] - v[j]
+            if r < spc[j]:
+                path[j] = i
+                spc[j] = r
+            if spc[j] < lowest or (spc[j] == lowest and row4col[j] == -1):
+                lowest = spc[j]
+                index = it
+        min_val = lowest
+        if min_val == np.inf:
+            return -1, min_val
+        j = remaining[index]
+        if row4col[j] == -1:
+            sink = j
+        else:
+            i = row4col[j]
+        sc[j] = True
+        num_remaining -= 1
+        remaining[index] = remaining[num_remaining]
+    return sink, min_val
+
+
+@njit(cache=True)
+def _lsap(cost: FloatArray) -> IntArray:
+    """Minimum-cost assignment of every row of cost (R, C), R <= C, finite: the column of each
+    row. The shortest-augmenting-path method scipy's ``linear_sum_assignment`` uses (Crouse,
+    2016), in the same order, so it gives scipy's answer (tests/test_labeling_kernels.py)."""
+    nr, nc = cost.shape
+    u = np.zeros(nr)
+    v = np.zeros(nc)
+    spc = np.empty(nc)
+    path = np.full(nc, -1, dtype=np.int64)
+    col4row = np.full(nr, -1, dtype=np.int64)
+    row4col = np.full(nc, -1, dtype=np.int64)
+    sr = np.zeros(nr, dtype=np.bool_)
+    sc = np.zeros(nc, dtype=np.bool_)
+    remaining = np.empty(nc, dtype=np.int64)
+    for cur in range(nr):
+        sink, min_val = _augment(cost, u, v, path, row4col, spc, cur, sr, sc, remaining)
+        if sink < 0:
+            return np.full(nr, -1, dtype=np.int64)  # infeasible (never: finite costs, R <= C)
+        u[cur] += min_val
+        for i in range(nr):
+            if sr[i] and i != cur:
+                u[i] += min_val - spc[col4row[i]]
+        for j in range(nc):
+            if sc[j]:
+                v[j] -= min_val - spc[j]
+        j = sink
+        while True:
+            i = path[j]
+            row4col[j] = i
+            k = col4row[i]
+            col4row[i] = j
+            j = k
+            if i == cur:
+                break
+    return col4row
+
+
+@njit(cache=True)
+def _solve(cost: FloatArray, nc: int, gate: float) -> tuple[IntArray, IntArray]:
+    """``linear_sum_assignment(cost)`` (rows, columns of the block [real | one dummy per row]),
+    with the isolated pairs taken directly and the contested rest (usually a few rows or none:
+    a marker in its own gate, nobody else's) solved by ``_lsap``."""
+    pr, pc, rr, rc, sub = _split_isolated(cost, nc, gate)
+    n_rr = rr.shape[0]
+    n_rc = rc.shape[0]
+    ri = np.empty(pr.shape[0] + n_rr, dtype=np.int64)
+    ci = np.empty(pr.shape[0] + n_rr, dtype=np.int64)
+    ri[: pr.shape[0]] = pr
+    ci[: pr.shape[0]] = pc
+    if n_rr:
+        sj = _lsap(sub)
+        for x in range(n_rr):
+            ri[pr.shape[0] + x] = rr[x]
+            # dummy column y of the rest is its row rr[y]'s dummy
+            ci[pr.shape[0] + x] = rc[sj[x]] if sj[x] < n_rc else nc + rr[sj[x] - n_rc]
+    return ri, ci
 
 
 @njit(cache=True)

@@ -6,6 +6,7 @@ in another process on loopback. Prints the figures of issue 5's Targets section.
     python benchmarks/bench_e2e.py --only soak --soak-seconds 300   # the 5-minute soak
     python benchmarks/bench_e2e.py --clients-impl raw   # a minimal RFC 6455 reader (cheaper per message)
     python benchmarks/bench_e2e.py --only 1000x10 --profile-daemon /tmp/d.prof   # where the daemon's time goes
+    python benchmarks/bench_e2e.py --busy-poll          # the daemon spins between frames (pipeline.busy_poll)
 
 Scenarios: ``240x1`` (240 Hz, 1 client), ``1000x10``, ``240x200``, ``soak`` (120 Hz, 500 clients, RSS at
 start and end), ``stall`` (1000 Hz, 9 readers + 1 client that stops reading after 500 frames).
@@ -270,6 +271,7 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
     env = {k: v for k, v in os.environ.items() if not k.startswith("VSTSTREAM_")}
     env["VSTSTREAM_PIPELINE_PROCESSING"] = args.processing
     env["VSTSTREAM_PIPELINE_QUEUE_FRAMES"] = str(args.queue_frames)
+    env["VSTSTREAM_PIPELINE_BUSY_POLL"] = "true" if args.busy_poll else "false"
     prefix = ["-m", "cProfile", "-o", args.profile_daemon] if args.profile_daemon else []
     daemon = subprocess.Popen(
         [sys.executable, *prefix, "-m", "vststream", "serve", "--source", f"udp://127.0.0.1:{src_port}",
@@ -364,7 +366,8 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
                 stage_vals.setdefault(k, []).append(int(v))
     worst = min(per_client) if per_client else 0
     out: dict[str, object] = {
-        "scenario": name, "rate_hz": rate, "clients": n_clients, "seconds": round(wall, 1),
+        "scenario": name, "rate_hz": rate, "clients": n_clients, "busy_poll": bool(args.busy_poll),
+        "seconds": round(wall, 1),
         "load_avg_1m": round(os.getloadavg()[0], 2),
         "emitted": n_frames, "received_by_daemon": int(sent_in), "published": int(published),
         "process_drops": int(d('vststream_dropped_total{stage="process"}')),
@@ -414,6 +417,8 @@ def main() -> int:
     ap.add_argument("--warmup-seconds", type=float, default=2.0,
                     help="frames emitted before the measured window (boot and warm-up), same emitter run")
     ap.add_argument("--processing", choices=["thread", "process", "inline"], default="thread")
+    ap.add_argument("--busy-poll", action="store_true",
+                    help="the daemon spins between frames (pipeline.busy_poll): no idle-CPU slowdown, one core busy")
     ap.add_argument("--queue-frames", type=int, default=2, help="pipeline.queue_frames of the daemon")
     ap.add_argument("--profile-daemon", metavar="FILE", default="",
                     help="run the daemon under cProfile and write its profile to FILE (figures are then slower)")

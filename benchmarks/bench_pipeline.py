@@ -2,6 +2,8 @@
 
     python benchmarks/bench_pipeline.py                 # demo model, 1 / 2 / 4 subjects (~40/80/160 markers)
     python benchmarks/bench_pipeline.py --frames 5000
+    python benchmarks/bench_pipeline.py --subjects 1 --gap-ms 3.5 --gap sleep   # paced: idle 3.5 ms before each frame
+    python benchmarks/bench_pipeline.py --subjects 1 --gap-ms 3.5 --gap spin    # the same gap, busy-waited
 
 Frames come from the simulator's target scenario (1 mm noise, 10 % bursty occlusion, 5 ghosts per
 frame, walking at 240 Hz; ``two`` for several subjects), generated before timing. The first
@@ -10,6 +12,11 @@ frame, walking at 240 Hz; ``two`` for several subjects), generated before timing
 thread-CPU time of ``process()`` (everything: prediction, both rounds, fits, PoseFrame packing) are
 recorded; the figures are medians over ``--repeats`` runs of the whole sequence. On a shared
 machine the wall figures carry other processes' load; the CPU figures are what one core gives.
+
+``--gap-ms`` paces the frames as a live stream does: before each timed frame the thread sleeps
+(``--gap sleep``, the CPU may go idle, as a daemon waiting for its next datagram) or busy-waits
+(``--gap spin``, as with ``pipeline.busy_poll``) that long. Comparing the two shows what idling
+between frames costs on this machine (docs/latency.md).
 """
 
 from __future__ import annotations
@@ -41,7 +48,19 @@ def _frames(n_subjects: int, frames: int, seed: int) -> list:
     return [skel, list(first.subject_names), [sim.frame(i).to_marker_frame() for i in range(frames)]]
 
 
-def bench(n_subjects: int, frames: int, warmup: int, repeats: int, seed: int) -> dict[str, float]:
+def _pause(gap_s: float, mode: str) -> None:
+    if gap_s <= 0:
+        return
+    if mode == "sleep":
+        time.sleep(gap_s)
+        return
+    end = time.perf_counter() + gap_s
+    while time.perf_counter() < end:
+        pass
+
+
+def bench(n_subjects: int, frames: int, warmup: int, repeats: int, seed: int, gap_s: float = 0.0,
+          gap_mode: str = "sleep") -> dict[str, float]:
     skel, names, mfs = _frames(n_subjects, frames + warmup, seed)
     runs = []
     for _ in range(repeats):
@@ -53,6 +72,7 @@ def bench(n_subjects: int, frames: int, warmup: int, repeats: int, seed: int) ->
         lab = np.empty(frames)
         sol = np.empty(frames)
         for i, f in enumerate(mfs[warmup:]):
+            _pause(gap_s, gap_mode)
             c0 = time.thread_time_ns()
             t0 = time.perf_counter_ns()
             pf = proc.process(f)
@@ -83,13 +103,16 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--subjects", default="1,2,4")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--gap-ms", type=float, default=0.0, help="pause before each timed frame (ms)")
+    ap.add_argument("--gap", choices=["sleep", "spin"], default="sleep", help="how the pause is spent")
     args = ap.parse_args()
-    print(f"cpu count {os.cpu_count()}, load average {os.getloadavg()[0]:.2f}, frames {args.frames} x {args.repeats} repeats")
+    print(f"cpu count {os.cpu_count()}, load average {os.getloadavg()[0]:.2f}, frames {args.frames} x {args.repeats} repeats"
+          + (f", {args.gap_ms} ms {args.gap} before each frame" if args.gap_ms > 0 else ", back to back"))
     print("wall = elapsed time (includes other processes on a shared machine); cpu = this thread's CPU time")
     print("subjects markers | frames/s wall | frames/s cpu | process() wall p50/p99 us | cpu p50/p99 us"
           " | label p50/p99 us | solve p50/p99 us | tracking")
     for ns in (int(x) for x in args.subjects.split(",")):
-        r = bench(ns, args.frames, args.warmup, args.repeats, args.seed)
+        r = bench(ns, args.frames, args.warmup, args.repeats, args.seed, args.gap_ms / 1000.0, args.gap)
         print(f"{int(r['subjects']):8d} {int(r['markers']):7d} | {r['fps']:13.0f} | {r['cpu_fps']:12.0f}"
               f" | {r['wall_p50']:7.0f} / {r['wall_p99']:6.0f} | {r['cpu_p50']:6.0f} / {r['cpu_p99']:6.0f}"
               f" | {r['label_p50']:6.0f} / {r['label_p99']:6.0f} | {r['solve_p50']:6.0f} / {r['solve_p99']:6.0f}"

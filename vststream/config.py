@@ -119,6 +119,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "queue_frames": Key(int, 2, "frames that may wait for label + solve; beyond it the oldest is dropped",
                             lambda v: None if 1 <= v <= 1000 else "must be from 1 to 1000"),
         "restart_sources": Key(bool, True, "reopen a source that fails or ends, with a capped backoff"),
+        "busy_poll": Key(bool, False, "spin the event loop between frames while input flows (one core stays "
+                         "busy): a CPU that idles between frames runs label + solve up to 2x slower "
+                         "(docs/latency.md)"),
     },
     "calibration": {
         "seconds": Key((int, float), 0, "calibrate every subject from this many seconds of live input at start "

@@ -47,6 +47,8 @@ FORCED_EXIT_STATUS = 1
 DRAIN_TIMEOUT_S = 0.3
 #: Period of the event-loop lag probe (s).
 LOOP_LAG_PERIOD_S = 0.01
+#: ``pipeline.busy_poll`` stops spinning after this long without input (s).
+BUSY_POLL_IDLE_S = 0.2
 #: GIL switch interval with a processing thread (Python's default is 5 ms, longer than a frame).
 GIL_SWITCH_INTERVAL_S = 0.0005
 #: Young-generation threshold of the garbage collector once the daemon runs (Python's default is
@@ -342,11 +344,16 @@ class Daemon:
             async with asyncio.TaskGroup() as tg:
                 tasks = pipeline.start(tg)
                 lag = tg.create_task(self._loop_lag_probe(), name="loop-lag")
+                spin = None
+                if bool(self.cfg.get("pipeline", "busy_poll")):
+                    spin = tg.create_task(self._busy_poll(pipeline), name="busy-poll")
                 calib = None
                 if self._calibration_tap is not None:
                     calib = tg.create_task(self._calibrate(subjects), name="calibration")
                 await self.stop_event.wait()
                 lag.cancel()
+                if spin is not None:
+                    spin.cancel()
                 if calib is not None:
                     calib.cancel()
                 log.info("stopping sources")
@@ -461,6 +468,23 @@ class Daemon:
             t0 = time.perf_counter()
             await asyncio.sleep(LOOP_LAG_PERIOD_S)
             hist.observe(max(0.0, (time.perf_counter() - t0 - LOOP_LAG_PERIOD_S) * 1e6))
+
+    async def _busy_poll(self, pipeline: Pipeline) -> None:
+        """``pipeline.busy_poll``: keep the event loop running (a zero-timeout poll per turn) while
+        frames arrive, so the CPU never drops into an idle state between frames. Measured on a
+        2-core VM: label + solve of a frame after a 4 ms idle gap took 2x as long as back to back
+        (docs/latency.md). After ``BUSY_POLL_IDLE_S`` without input it sleeps between checks: a
+        daemon with a silent source costs nothing."""
+        log.info("busy polling between frames while input flows (one core stays busy)")
+        seen = -1
+        last = time.monotonic()
+        while True:
+            n = sum(slot.frames for slot in pipeline.slots)
+            now = time.monotonic()
+            if n != seen:
+                seen = n
+                last = now
+            await asyncio.sleep(0.0 if now - last < BUSY_POLL_IDLE_S else BUSY_POLL_IDLE_S / 4)
 
     def _announce(self, subjects: Sequence[Subject]) -> None:
         names = ", ".join(s.name for s in subjects)

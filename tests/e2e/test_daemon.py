@@ -401,3 +401,27 @@ def test_processing_in_a_child_process_streams_and_stops() -> None:
     frames = [int(m["frame"]) for m in got]  # type: ignore[call-overload]
     assert frames == sorted(frames)
     assert all({"dispatch", "return", "label", "solve", "total"} <= set(m["latency_us"]) for m in got)  # type: ignore[arg-type]
+
+
+def test_busy_poll_streams_and_stops() -> None:
+    """``pipeline.busy_poll``: the spinning loop still serves frames in order, and SIGTERM still
+    stops everything with status 0."""
+    d = DaemonProcess("--log-level", "info", env={"VSTSTREAM_PIPELINE_BUSY_POLL": "true"})
+    try:
+        d.wait_listening(timeout_s=120.0)
+
+        async def read() -> list[int]:
+            out: list[int] = []
+            async with connect(d.url, compression=None) as ws:
+                while len(out) < 30:
+                    m = orjson.loads(await asyncio.wait_for(ws.recv(), 30))
+                    if m["type"] == "frame":
+                        out.append(int(m["frame"]))
+            return out
+
+        got = asyncio.run(asyncio.wait_for(read(), 120))
+    finally:
+        code, out = d.stop()
+    assert code == 0, out
+    assert got == sorted(got) and len(set(got)) == len(got)
+    assert "busy polling between frames" in out

@@ -1,0 +1,50 @@
+"""``pipeline.busy_poll`` spins only while input flows: once the sources fall silent the task
+sleeps between checks (a daemon with a silent source costs nothing)."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from types import SimpleNamespace
+from typing import Any, cast
+
+from vststream.daemon import BUSY_POLL_IDLE_S, Daemon
+
+
+class _CountingSlot:
+    """A source slot whose frame counter counts how often it is read (and can keep moving)."""
+
+    def __init__(self) -> None:
+        self.reads = 0
+        self.flowing = True
+
+    @property
+    def frames(self) -> int:
+        self.reads += 1
+        return self.reads if self.flowing else 0
+
+
+def test_busy_poll_spins_while_frames_flow_and_rests_when_they_stop() -> None:
+    slot = _CountingSlot()
+    pipeline = cast(Any, SimpleNamespace(slots=[slot]))
+    daemon = cast(Any, Daemon.__new__(Daemon))
+
+    async def run() -> tuple[int, int]:
+        task = asyncio.create_task(Daemon._busy_poll(daemon, pipeline))
+        await asyncio.sleep(0.3)
+        spinning = slot.reads
+        slot.flowing = False
+        await asyncio.sleep(BUSY_POLL_IDLE_S + 0.2)  # the idle threshold passes
+        before = slot.reads
+        t0 = time.monotonic()
+        await asyncio.sleep(0.5)
+        resting = slot.reads - before
+        task.cancel()
+        assert time.monotonic() - t0 >= 0.5
+        return spinning, resting
+
+    spinning, resting = asyncio.run(run())
+    # spinning: a check per loop turn (tens of thousands a second here); resting: one every
+    # BUSY_POLL_IDLE_S / 4 (10 in 0.5 s), whatever the machine's load
+    assert spinning > 200
+    assert resting <= 0.5 / (BUSY_POLL_IDLE_S / 4) + 3

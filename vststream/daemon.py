@@ -192,7 +192,7 @@ class Daemon:
         self.cfg = cfg
         self.processor_factory = processor_factory
         self.source_factory = source_factory
-        self.announce = announce or (lambda s: print(s, flush=True))
+        self.announce = announce or self._print_announcement
         self.metrics = Registry()
         self.stop_event = asyncio.Event()
         self.signals = 0
@@ -468,6 +468,13 @@ class Daemon:
             t0 = time.perf_counter()
             await asyncio.sleep(LOOP_LAG_PERIOD_S)
             hist.observe(max(0.0, (time.perf_counter() - t0 - LOOP_LAG_PERIOD_S) * 1e6))
+
+    def _print_announcement(self, line: str) -> None:
+        """Where to connect (and other start-up news): a plain line on stdout, for people and
+        scripts; with ``--log-format json`` also a log record, so a log collector has it too."""
+        print(line, flush=True)
+        if self.cfg.get("", "log_format") == "json":
+            log.info("%s", line.removeprefix("vststream: "))
 
     async def _busy_poll(self, pipeline: Pipeline) -> None:
         """``pipeline.busy_poll``: keep the event loop running (a zero-timeout poll per turn) while

@@ -343,6 +343,8 @@ def test_json_logs_and_default_sim_source() -> None:
     assert logs and all({"ts", "level", "logger", "msg"} <= set(rec) for rec in logs)
     assert any("SIGTERM" in rec["msg"] for rec in logs)
     assert any(line.startswith("vststream: websocket ws://127.0.0.1:") for line in out.splitlines())
+    # the same news as log records, for a log collector
+    assert any(rec["msg"].startswith("websocket ws://127.0.0.1:") for rec in logs)
 
 
 def test_live_calibration_saves_and_switches(tmp_path: Path) -> None:

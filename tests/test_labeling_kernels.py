@@ -19,12 +19,16 @@ from vststream.labeling.kernels import (
     nb_group_selection,
     nb_lone_labels,
     nb_mirrored,
+    nb_observed,
     nb_pairwise_sum,
+    nb_pose_markers,
     nb_rigid_check,
     nb_rigid_consistency,
     nb_round2_sigma,
     nb_tight_sigma,
     nb_update_state,
+    nb_valid_points,
+    pose_markers_numpy,
     rigid_check_numpy,
     rigid_consistency_numpy,
     update_state_numpy,
@@ -430,3 +434,44 @@ def test_lsap_gives_scipys_assignment(seed: int) -> None:
             cost[1] = cost[0]
     _, want = linear_sum_assignment(cost)
     np.testing.assert_array_equal(_lsap(cost), want)
+
+
+def test_pose_markers_numba_equals_numpy(skel: Skeleton) -> None:
+    """The published markers, residuals and residual RMS of a subject, compiled, equal the numpy
+    code's bit for bit (nothing labeled included: NaN RMS)."""
+    rng = np.random.default_rng(37)
+    m = skel.n_markers
+    for k in range(100):
+        pts = rng.uniform(-2000.0, 2000.0, (m + 10, 3))
+        model = pts[:m] + rng.normal(0.0, 5.0, (m, 3))
+        frac = 0.0 if k % 10 == 0 else rng.uniform(0.1, 1.0)
+        lab = np.where(rng.random(m) < frac, rng.permutation(m + 10)[:m], -1).astype(np.int64)
+        a = nb_pose_markers(lab, pts, model)
+        b = pose_markers_numpy(lab, pts, model)
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+        assert (np.isnan(a[2]) and np.isnan(b[2])) or a[2] == b[2]
+
+
+def test_valid_points_and_observation_kernels() -> None:
+    """The point validity test (NaN, inf, 1e12 and the bound itself are invalid) and the solver's
+    observation (skipped or unlabeled markers NaN) equal their numpy expressions."""
+    from vststream.labeling.labeler import MAX_ABS_MM
+
+    rng = np.random.default_rng(41)
+    for _ in range(50):
+        n = int(rng.integers(0, 60))
+        pts = rng.uniform(-3000.0, 3000.0, (n, 3))
+        bad = rng.random((n, 3)) < 0.05
+        pts[bad] = rng.choice(np.array([np.nan, np.inf, -np.inf, 1e12, MAX_ABS_MM, -MAX_ABS_MM]), int(bad.sum()))
+        valid, n_bad = nb_valid_points(pts, MAX_ABS_MM)
+        want = (np.abs(pts) < MAX_ABS_MM).all(axis=1)
+        np.testing.assert_array_equal(valid, want)
+        assert n_bad == int((~want).sum())
+        m = 30
+        lab = np.where(rng.random(m) < 0.7, rng.integers(0, max(n, 1), m), -1).astype(np.int64) if n else np.full(m, -1)
+        skip = rng.random(m) < 0.2
+        obs = np.full((m, 3), np.nan)
+        use = (lab >= 0) & ~skip
+        obs[use] = pts[lab[use]] if n else obs[use]
+        np.testing.assert_array_equal(nb_observed(lab.astype(np.int64), skip, pts), obs)

@@ -15,6 +15,9 @@ For ``labeler.py`` (one compiled call instead of 5–20 small numpy calls each):
   ``update_state_numpy`` is its reference.
 - ``nb_rigid_consistency``: ``Labeler._rigid_consistency`` (``rigid_consistency_numpy``).
 - ``nb_rigid_check``: ``Labeler._rigid_check`` (``rigid_check_numpy``).
+- ``nb_valid_points`` / ``nb_observed``: the point validity test and the solver's observation
+  of ``Labeler.step``.
+- ``nb_pose_markers``: the marker figures of ``FrameProcessor._subject_pose`` (``pose_markers_numpy``).
 - ``nb_tight_sigma`` / ``nb_round2_sigma``: ``Labeler._tight_sigma`` / ``_round2_sigma``.
 - ``nb_group_selection`` / ``nb_lone_labels``: the groups ``Labeler._search_lost_segments`` looks
   at this frame, and the lone labels of ``Labeler._lone_labels`` (groups as ``group_start`` /
@@ -600,6 +603,79 @@ def rigid_check_numpy(
         tol = max(rigid_tol_mm, 3.0 * float(np.sqrt(np.median(resid_ms[others]))))
         if float(np.median(errs)) > tol:
             lab[mk] = -1
+
+
+@njit
+def nb_pose_markers(lab: IntArray, points: FloatArray, model: FloatArray) -> tuple[FloatArray, FloatArray, float]:
+    """``FrameProcessor._subject_pose``'s per-marker figures: (markers (M, 3): each labeled marker's
+    point, NaN rows unlabeled; residuals (M,): its distance to the fitted model marker, NaN
+    unlabeled; RMS of those residuals, NaN when none), as ``pose_markers_numpy`` computes them."""
+    m = lab.shape[0]
+    markers = np.full((m, 3), np.nan)
+    resid = np.full(m, np.nan)
+    sq = np.empty(m)
+    n = 0
+    for k in range(m):
+        p = lab[k]
+        if p < 0:
+            continue
+        x = points[p, 0]
+        y = points[p, 1]
+        z = points[p, 2]
+        markers[k, 0] = x
+        markers[k, 1] = y
+        markers[k, 2] = z
+        dx = x - model[k, 0]
+        dy = y - model[k, 1]
+        dz = z - model[k, 2]
+        r = np.sqrt(dx * dx + dy * dy + dz * dz)
+        resid[k] = r
+        sq[n] = r * r
+        n += 1
+    rms = np.sqrt(nb_pairwise_sum(sq, 0, n) / n) if n else np.nan
+    return markers, resid, rms
+
+
+def pose_markers_numpy(lab: IntArray, points: FloatArray, model: FloatArray) -> tuple[FloatArray, FloatArray, float]:
+    """Reference of ``nb_pose_markers`` (the numpy code of ``FrameProcessor._subject_pose``)."""
+    m = lab.shape[0]
+    markers = np.full((m, 3), np.nan)
+    lm = lab >= 0
+    markers[lm] = points[lab[lm]]
+    resid = np.full(m, np.nan)
+    resid[lm] = np.linalg.norm(markers[lm] - model[lm], axis=1)
+    rms = float(np.sqrt(np.mean(resid[lm] ** 2))) if lm.any() else float("nan")
+    return markers, resid, rms
+
+
+@njit
+def nb_valid_points(points: FloatArray, max_abs: float) -> tuple[BoolArray, int]:
+    """(valid (N,), invalid count): a point is valid when every coordinate's magnitude is below
+    ``max_abs`` (NaN is not)."""
+    n = points.shape[0]
+    valid = np.empty(n, dtype=np.bool_)
+    bad = 0
+    for i in range(n):
+        ok = abs(points[i, 0]) < max_abs and abs(points[i, 1]) < max_abs and abs(points[i, 2]) < max_abs
+        valid[i] = ok
+        if not ok:
+            bad += 1
+    return valid, bad
+
+
+@njit
+def nb_observed(lab: IntArray, skip: BoolArray, points: FloatArray) -> FloatArray:
+    """The solver's observation (M, 3): labeled markers not in ``skip`` at their points, the rest
+    NaN (unseen)."""
+    m = lab.shape[0]
+    obs = np.full((m, 3), np.nan)
+    for k in range(m):
+        p = lab[k]
+        if p >= 0 and not skip[k]:
+            obs[k, 0] = points[p, 0]
+            obs[k, 1] = points[p, 1]
+            obs[k, 2] = points[p, 2]
+    return obs
 
 
 @njit

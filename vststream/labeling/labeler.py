@@ -66,12 +66,14 @@ from vststream.labeling.kernels import (
     nb_group_selection,
     nb_lone_labels,
     nb_mirrored,
+    nb_observed,
     nb_rigid_check,
     nb_rigid_consistency,
     nb_round2_sigma,
     nb_swap_due,
     nb_tight_sigma,
     nb_update_state,
+    nb_valid_points,
 )
 from vststream.labeling.predict import Predictor, prediction_sigma
 from vststream.labeling.reacquire import CHIRAL_MIN, cluster_match, rigid_groups, search_segment
@@ -247,6 +249,7 @@ class _Track:
     chain_next: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (G,) next chain search
     chain_fail: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (G,) searches in vain
     q_zero: FloatArray = field(default_factory=lambda: np.zeros(0))  # (D,) the reference joint state
+    no_skip: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (M,) all False (nb_observed)
 
 
 def _base_sigma(skel: Skeleton, floor: float) -> FloatArray:
@@ -382,6 +385,7 @@ class Labeler:
             seg_lost=np.zeros(skel.n_segments, dtype=bool),
             pose_doubt=np.zeros(skel.n_segments, dtype=bool),
             q_zero=np.asarray(skel.zero_state(), dtype=np.float64).reshape(-1),
+            no_skip=np.zeros(m, dtype=bool),
             seg_mask=seg_mask,
             has_markers=seg_mask.any(axis=1),
             groups=groups,
@@ -429,13 +433,13 @@ class Labeler:
         solve_ns = 0
         self._chain_ns = 0
         cfg = self.config
+        points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         n = points.shape[0]
         gap = self._gap(frame)
         self._last_frame = frame
         self._frame_index += 1
         self.stats["frames"] += 1
-        valid: BoolArray = np.asarray((np.abs(points) < MAX_ABS_MM).all(axis=1), dtype=bool).reshape(n)
-        n_bad = int(n - valid.sum())
+        valid, n_bad = nb_valid_points(points, MAX_ABS_MM)
         if n_bad:
             self.stats["absurd_points"] += n_bad
         claimed: BoolArray = ~valid
@@ -502,9 +506,7 @@ class Labeler:
         fits1: dict[int, Any] = {}
         for i in tracked:
             t = self.tracks[i]
-            use = (labels[i] >= 0) & ~amb1[i]
-            obs = np.full((t.skel.n_markers, 3), np.nan)
-            obs[use] = points[labels[i][use]]
+            obs = nb_observed(labels[i], amb1[i], points)
             ts = time.perf_counter_ns()
             fits1[i] = t.solver.fit(obs, preds[i][0], iterations=cfg.iterations_round1)
             solve_ns += time.perf_counter_ns() - ts
@@ -646,7 +648,7 @@ class Labeler:
             lm = lab >= 0
             claimed[lab[lm]] = True
             self._update_state(t, lab, fit, gap)
-            frac = float(lm.mean()) if lm.size else 0.0
+            frac = np.count_nonzero(lm) / lm.size if lm.size else 0.0
             if frac < cfg.reinit_fraction:
                 t.bad_frames += 1
             else:
@@ -1058,10 +1060,7 @@ class Labeler:
                                                               self.config.rigid_tol_mm))
 
     def _fit_labels(self, t: _Track, lab: IntArray, points: FloatArray, q0: FloatArray, iterations: int) -> Any:
-        obs = np.full((t.skel.n_markers, 3), np.nan)
-        lm = lab >= 0
-        obs[lm] = points[lab[lm]]
-        return t.solver.fit(obs, q0, iterations=iterations)
+        return t.solver.fit(nb_observed(lab, t.no_skip, points), q0, iterations=iterations)
 
     def _update_state(self, t: _Track, lab: IntArray, fit: Any, gap: int) -> None:
         # one kernel (labeling/kernels.py): re-acquisition of lost segments (unseen for

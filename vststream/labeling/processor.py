@@ -27,6 +27,7 @@ from vststream.frames import NO_ID, MarkerFrame, PoseFrame, SubjectPose
 from vststream.kinematics.forward import forward, seg2parent
 from vststream.kinematics.tree import Skeleton
 from vststream.labeling.boot import SolverLike
+from vststream.labeling.kernels import nb_pose_markers
 from vststream.labeling.labeler import Labeler, LabelerConfig, LabelResult
 from vststream.solving import Solver
 
@@ -218,12 +219,12 @@ class FrameProcessor:
         sr = res.subjects[i]
         st = self._static[i]
         m = skel.n_markers
-        markers = np.full((m, 3), np.nan)
         lab = sr.labels
-        lm = lab >= 0
-        markers[lm] = pts[lab[lm]]
         fit = sr.fit
         if fit is None:
+            markers = np.full((m, 3), np.nan)
+            lm = lab >= 0
+            markers[lm] = pts[lab[lm]]
             return SubjectPose(
                 name=name,
                 segment_names=skel.segment_names,
@@ -240,14 +241,12 @@ class FrameProcessor:
                 quality=0.0,
                 residual_mm=float("nan"),
             )
-        model = np.asarray(fit.model_markers, dtype=np.float64)
-        resid = np.full(m, np.nan)
-        resid[lm] = np.linalg.norm(markers[lm] - model[lm], axis=1)
+        markers, resid, rms = nb_pose_markers(np.ascontiguousarray(lab, dtype=np.int64), pts,
+                                              np.ascontiguousarray(fit.model_markers, dtype=np.float64))
         occluded = np.asarray(fit.occluded, dtype=bool).copy()
         quality = float(fit.quality) if sr.tracking else 0.0
         if not sr.tracking:
             occluded[:] = True
-        rms = float(np.sqrt(np.mean(resid[lm] ** 2))) if lm.any() else float("nan")
         return SubjectPose(
             name=name,
             segment_names=skel.segment_names,
@@ -262,7 +261,7 @@ class FrameProcessor:
             markers=markers,
             residuals=resid,
             quality=min(max(quality, 0.0), 1.0),
-            residual_mm=rms,
+            residual_mm=float(rms),
         )
 
     def _fallback_pose(self, i: int) -> SubjectPose:

@@ -16,6 +16,7 @@ from tests.skeletons import full_body
 from vststream.kinematics import Skeleton, forward
 from vststream.labeling.assign import CHI2_3_999, _build_numba, _finish_numba, _finish_numpy, assign
 from vststream.labeling.kernels import (
+    nb_chain_groups,
     nb_group_selection,
     nb_lone_labels,
     nb_mirrored,
@@ -475,3 +476,38 @@ def test_valid_points_and_observation_kernels() -> None:
         use = (lab >= 0) & ~skip
         obs[use] = pts[lab[use]] if n else obs[use]
         np.testing.assert_array_equal(nb_observed(lab.astype(np.int64), skip, pts), obs)
+
+
+def test_chain_group_tests_numba_equals_numpy(skel: Skeleton) -> None:
+    """``nb_chain_groups`` passes the groups the numpy tests of ``_search_lost_chains`` passed."""
+    from vststream.labeling.chains import group_parents
+    from vststream.labeling.reacquire import rigid_groups
+
+    gmask, starts, members = _group_tables(skel)
+    parent = group_parents(skel, rigid_groups(skel))
+    rng = np.random.default_rng(43)
+    passed = 0
+    for fi in range(300):
+        st = _state(skel, rng)
+        lab, miss = st["lab"], st["miss"]
+        lab[rng.random(lab.size) < 0.5] = -1
+        seen = rng.choice(np.array([0, 10, 59, 60, 500]), skel.n_markers).astype(np.int64)
+        chain_next = rng.choice(np.array([0, fi, fi + 1, 10**6]), gmask.shape[0]).astype(np.int64)
+        lost_frames = float(rng.choice([3.0, 24.0, 60.0]))
+        n_lab = (gmask & (lab >= 0)[None, :]).sum(axis=1)
+        gmin = np.where(gmask, miss[None, :], 10**9).min(axis=1)
+        want = []
+        for g in np.flatnonzero((n_lab == 0) & (gmin >= 3)).tolist():
+            if fi < chain_next[g]:
+                continue
+            if parent[g] >= 0 and n_lab[parent[g]] == 0:
+                continue
+            gm = np.flatnonzero(gmask[g])
+            if seen[gm].min() >= 60 and miss[gm].min() < lost_frames:
+                continue
+            want.append(g)
+        got, n2 = nb_chain_groups(starts, members, lab, miss, seen, chain_next, parent, fi, 3, 60, lost_frames)
+        assert got.tolist() == want
+        np.testing.assert_array_equal(n2, n_lab)
+        passed += len(want)
+    assert passed > 0

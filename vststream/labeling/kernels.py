@@ -692,6 +692,47 @@ def nb_chain_due(
 
 
 @njit
+def nb_chain_groups(
+    group_start: IntArray, group_members: IntArray, lab: IntArray, miss: IntArray, seen_frames: IntArray,
+    chain_next: IntArray, group_parent: IntArray, frame_index: int, reacq_after_frames: int, history_frames: int,
+    lost_frames: float,
+) -> tuple[IntArray, IntArray]:  # pragma: no cover - compiled
+    """``Labeler._search_lost_chains``'s first tests, per group: (the groups that pass, in order;
+    labeled markers per group). A group passes when none of its markers is labeled and all have
+    been unseen for reacq_after_frames, its next search is due (chain_next), its parent group (if
+    any) has a label, and it was either never tracked for history_frames (some marker) or has
+    been lost for lost_frames (every marker)."""
+    ng = group_start.shape[0] - 1
+    n_lab = np.zeros(ng, dtype=np.int64)
+    gmin = np.empty(ng, dtype=np.int64)
+    young = np.zeros(ng, dtype=np.bool_)
+    for g in range(ng):
+        lo = 10**9
+        for j in range(group_start[g], group_start[g + 1]):
+            k = group_members[j]
+            if lab[k] >= 0:
+                n_lab[g] += 1
+            if miss[k] < lo:
+                lo = miss[k]
+            if seen_frames[k] < history_frames:
+                young[g] = True
+        gmin[g] = lo
+    out = np.empty(ng, dtype=np.int64)
+    n = 0
+    for g in range(ng):
+        if n_lab[g] != 0 or gmin[g] < reacq_after_frames or frame_index < chain_next[g]:
+            continue
+        pg = group_parent[g]
+        if pg >= 0 and n_lab[pg] == 0:
+            continue
+        if not young[g] and gmin[g] < lost_frames:
+            continue
+        out[n] = g
+        n += 1
+    return out[:n].copy(), n_lab
+
+
+@njit
 def nb_swap_due(
     lab: IntArray, miss: IntArray, pair_a: IntArray, pair_b: IntArray, due: BoolArray, frame_index: int, every: int,
 ) -> int:  # pragma: no cover - compiled

@@ -63,6 +63,7 @@ from vststream.labeling.chains import (
 from vststream.labeling.kernels import (
     nb_chain_bookkeeping,
     nb_chain_due,
+    nb_chain_groups,
     nb_group_selection,
     nb_lone_labels,
     nb_mirrored,
@@ -892,19 +893,17 @@ class Labeler:
         if not nb_chain_due(lab, t.miss, t.seen_frames, cfg.reacq_after_frames, cfg.chain_history_frames,
                             float(lost_frames)):
             return None  # nothing lost that a chain search is for: the common case
-        skel = t.skel
-        n_lab = (t.group_mask & (lab >= 0)[None, :]).sum(axis=1)
-        gmin = np.where(t.group_mask, t.miss[None, :], 10**9).min(axis=1)
-        lost = (n_lab == 0) & (gmin >= cfg.reacq_after_frames)
-        if not lost.any():
+        # groups wholly lost and due, under a labeled parent group, and never tracked or lost for
+        # long (one tracked before and hidden briefly is the segment search's: found when back)
+        cand, _ = nb_chain_groups(t.group_start, t.group_members, lab, t.miss, t.seen_frames, t.chain_next,
+                                  t.group_parent, self._frame_index, cfg.reacq_after_frames,
+                                  cfg.chain_history_frames, float(lost_frames))
+        if cand.size == 0:
             return None
+        skel = t.skel
         labeled_seg = np.bincount(skel.marker_segment[lab >= 0], minlength=skel.n_segments) > 0
-        for g in np.flatnonzero(lost).tolist():
-            if self._frame_index < int(t.chain_next[g]):
-                continue
+        for g in cand.tolist():
             pg = int(t.group_parent[g])
-            if pg >= 0 and n_lab[pg] == 0:
-                continue  # not the top of its chain, or hanging on an unseen parent
             root_seg = t.groups[g][0]
             if pg < 0:
                 a = int(skel.parent[root_seg])
@@ -913,8 +912,6 @@ class Labeler:
                 if a < 0 or not labeled_seg[a]:
                     continue  # the anchor is not seen: nothing to hang the chain on
             gm = t.groups[g][1]
-            if int(t.seen_frames[gm].min()) >= cfg.chain_history_frames and int(t.miss[gm].min()) < lost_frames:
-                continue  # tracked before and hidden briefly: the segment search finds it when it is back
             chain = [g]
             k = 0
             while k < len(chain):

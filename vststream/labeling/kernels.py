@@ -21,7 +21,8 @@ For ``labeler.py`` (one compiled call instead of 5–20 small numpy calls each):
 - ``nb_tight_sigma`` / ``nb_round2_sigma``: ``Labeler._tight_sigma`` / ``_round2_sigma``.
 - ``nb_group_selection`` / ``nb_lone_labels``: the groups ``Labeler._search_lost_segments`` looks
   at this frame, and the lone labels of ``Labeler._lone_labels`` (groups as ``group_start`` /
-  ``group_members`` instead of the (G, M) ``group_mask``).
+  ``group_members``: group g's markers are ``group_members[group_start[g] : group_start[g + 1]]``).
+- ``nb_chain_groups``: the per-group tests of ``Labeler._search_lost_chains``.
 - ``nb_mirrored`` / ``nb_shell``: ``reacquire.mirrored`` and the shell test of
   ``reacquire.search_segment``.
 - ``nb_pairwise_sum``: numpy's pairwise summation order, so means equal numpy's bit for bit.

@@ -220,7 +220,6 @@ class _Track:
     has_markers: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (S,)
     groups: list[tuple[int, IntArray]] = field(default_factory=list)  # rigid marker groups (reacquire.py)
     dof_segment: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (D,) owning segment
-    group_mask: BoolArray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))  # (G, M)
     group_start: IntArray = field(default_factory=lambda: np.zeros(1, dtype=np.int64))  # (G+1,) into group_members
     group_members: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # markers of every group
     rms_ema: float = 0.0  # running fit RMS of the subject (mm)
@@ -343,9 +342,6 @@ class Labeler:
         m = skel.n_markers
         seg_mask = skel.marker_segment[None, :] == np.arange(skel.n_segments)[:, None]
         groups = rigid_groups(skel)
-        group_mask = np.zeros((len(groups), m), dtype=bool)
-        for g, (_, gm) in enumerate(groups):
-            group_mask[g, gm] = True
         pa: list[int] = []
         pb: list[int] = []
         for _, gm in groups:
@@ -390,7 +386,6 @@ class Labeler:
             seg_mask=seg_mask,
             has_markers=seg_mask.any(axis=1),
             groups=groups,
-            group_mask=group_mask,
             group_parent=group_parents(skel, groups),
             chain_next=np.zeros(len(groups), dtype=np.int64),
             chain_fail=np.zeros(len(groups), dtype=np.int64),

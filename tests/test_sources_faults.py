@@ -78,6 +78,33 @@ async def test_udp_bad_datagrams_are_counted_and_the_next_good_one_arrives(
     assert 1 <= len(udp_warnings) <= 2  # rate limited: one report, not one per datagram
 
 
+async def test_udp_receive_time_is_the_kernels_arrival_time() -> None:
+    """A datagram that waited in the socket buffer (the loop was busy) keeps the time it arrived,
+    so its ingest latency includes the wait; one with an implausible stamp gets the read time."""
+    import time
+
+    from vststream.frames import now_us
+    from vststream.sources import udp
+
+    if udp._SO_TIMESTAMPNS is None:
+        pytest.skip("no SO_TIMESTAMPNS on this platform")
+    async with UdpSource.from_url(SourceUrl.parse("udp://127.0.0.1:0")) as src:
+        assert src.bound is not None
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+            t_sent = now_us()
+            tx.sendto(_msg(7), src.bound)
+            time.sleep(0.08)  # the event loop is blocked: the datagram waits in the kernel
+            t_read = now_us()
+            frame = await _next(src)
+    assert frame.frame == 7  # type: ignore[attr-defined]
+    t_rx = frame.t_receive_us  # type: ignore[attr-defined]
+    assert t_sent - 1000 <= t_rx <= t_read - 60_000  # stamped on arrival, not when read
+    # no stamp, or one from the future or far past (a clock step): the read time
+    assert udp.kernel_receive_us([], 123) == 123
+    far = struct.pack("@ll", 10, 0)
+    assert udp.kernel_receive_us([(socket.SOL_SOCKET, udp._SO_TIMESTAMPNS, far)], 10**16) == 10**16
+
+
 async def test_udp_ipv6_loopback() -> None:
     try:
         probe = socket.socket(socket.AF_INET6, socket.SOCK_DGRAM)

@@ -9,10 +9,13 @@ buffer asked of the kernel), ``?iface=ADDR`` (IPv4 multicast interface address, 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import ipaddress
 import logging
+import platform
 import socket
 import struct
+import sys
 from typing import ClassVar
 
 from vststream.errors import SourceError
@@ -47,15 +50,34 @@ def parse_host_port(url: SourceUrl) -> tuple[str, int]:
     return host or "0.0.0.0", port
 
 
-class _Protocol(asyncio.DatagramProtocol):
-    def __init__(self, source: UdpSource) -> None:
-        self.source = source
+#: Largest datagram read (a VSTM frame fits one UDP payload: at most 65 507 bytes over IPv4).
+MAX_DATAGRAM_BYTES = 65536
+#: Datagrams read per wake-up of the event loop at most (then the loop runs other work).
+MAX_READS_PER_WAKE = 64
+#: Linux architectures whose socket option numbers are asm-generic's (not alpha, mips, parisc, sparc).
+_GENERIC_SOCKET_ABI = ("x86_64", "i686", "i386", "aarch64", "arm64", "armv7l", "armv6l", "riscv64",
+                       "ppc64le", "s390x", "loongarch64")
+#: SO_TIMESTAMPNS control message: a ``struct timespec`` (two native longs).
+_TIMESPEC = struct.Struct("@ll")
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", None)
+if _SO_TIMESTAMPNS is None and sys.platform == "linux" and platform.machine() in _GENERIC_SOCKET_ABI:
+    _SO_TIMESTAMPNS = 35  # Python does not export it; asm-generic/socket.h (SO_TIMESTAMPNS_OLD)
+_ANC_BYTES = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 0
+#: A kernel arrival time further than this from now (µs) is a clock step, not a wait: ignored.
+MAX_BUFFER_WAIT_US = 10_000_000
 
-    def datagram_received(self, data: bytes, addr: tuple[str | int, ...]) -> None:
-        self.source._on_datagram(data)
 
-    def error_received(self, exc: Exception) -> None:
-        self.source._warn.warning("UDP receive error on %s: %s", self.source.url.raw, exc)
+def kernel_receive_us(ancdata: list[tuple[int, int, bytes]], now: int) -> int:
+    """The datagram's arrival time in the kernel (µs since the epoch, ``SO_TIMESTAMPNS``) from
+    ``recvmsg``'s control messages; ``now`` when there is none or it is implausible. The time a
+    datagram waited in the socket buffer then counts as part of its ingest latency."""
+    for level, kind, data in ancdata:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(data)
+            t = sec * 1_000_000 + nsec // 1000
+            if 0 <= now - t <= MAX_BUFFER_WAIT_US:
+                return int(t)
+    return now
 
 
 class UdpSource(Source):
@@ -90,7 +112,8 @@ class UdpSource(Source):
                 raise SourceError(f"source URL {url.raw!r}: group {self.group} is not a multicast address")
             self._family = socket.AF_INET6 if g.version == 6 else socket.AF_INET
         self._channel = FrameChannel(self.queue_frames)
-        self._transport: asyncio.DatagramTransport | None = None
+        self._sock: socket.socket | None = None
+        self._stamped = False  # the kernel stamps arrival times (SO_TIMESTAMPNS)
         self._warn = RateLimitedLog(log)
         self.bound: tuple[str, int] | None = None
 
@@ -132,14 +155,41 @@ class UdpSource(Source):
     async def open(self) -> None:
         loop = asyncio.get_running_loop()
         sock = self._make_socket()
-        transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), sock=sock)
-        self._transport = transport
+        if _SO_TIMESTAMPNS is not None:
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                self._stamped = True
+            except OSError:
+                log.info("no kernel receive timestamps on %s: receive time is when it is read", self.url.raw)
+        self._sock = sock
+        loop.add_reader(sock.fileno(), self._on_readable)
         name = sock.getsockname()
         self.bound = (str(name[0]), int(name[1]))
         log.info("listening for VSTM datagrams on %s:%d", *self.bound)
 
-    def _on_datagram(self, data: bytes) -> None:
-        t_rx = now_us()
+    def _on_readable(self) -> None:
+        sock = self._sock
+        if sock is None:
+            return
+        for _ in range(MAX_READS_PER_WAKE):
+            try:
+                if self._stamped:
+                    data, anc, _flags, _addr = sock.recvmsg(MAX_DATAGRAM_BYTES, _ANC_BYTES)
+                    t_rx = kernel_receive_us(anc, now_us())
+                else:
+                    data = sock.recv(MAX_DATAGRAM_BYTES)
+                    t_rx = now_us()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # e.g. an ICMP error reported on the socket: the next read goes on
+                self._warn.warning("UDP receive error on %s: %s", self.url.raw, exc)
+                return
+            self._on_datagram(data, t_rx)
+
+    def _on_datagram(self, data: bytes, t_rx: int | None = None) -> None:
+        """One datagram; t_rx: when it arrived (µs since the epoch; now when not given)."""
+        if t_rx is None:
+            t_rx = now_us()
         out = vstm.decode(data)
         c = self.counters
         if isinstance(out, vstm.Rejected):
@@ -161,7 +211,9 @@ class UdpSource(Source):
         return await self._channel.get()
 
     async def close(self) -> None:
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
+        if self._sock is not None:
+            with contextlib.suppress(Exception):  # the loop may be closing too
+                asyncio.get_running_loop().remove_reader(self._sock.fileno())
+            self._sock.close()
+            self._sock = None
         self._channel.close()

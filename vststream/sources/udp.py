@@ -52,8 +52,6 @@ def parse_host_port(url: SourceUrl) -> tuple[str, int]:
 
 #: Largest datagram read (a VSTM frame fits one UDP payload: at most 65 507 bytes over IPv4).
 MAX_DATAGRAM_BYTES = 65536
-#: Datagrams read per wake-up of the event loop at most (then the loop runs other work).
-MAX_READS_PER_WAKE = 64
 #: Linux architectures whose socket option numbers are asm-generic's (not alpha, mips, parisc, sparc).
 _GENERIC_SOCKET_ABI = ("x86_64", "i686", "i386", "aarch64", "arm64", "armv7l", "armv6l", "riscv64",
                        "ppc64le", "s390x", "loongarch64")
@@ -168,23 +166,25 @@ class UdpSource(Source):
         log.info("listening for VSTM datagrams on %s:%d", *self.bound)
 
     def _on_readable(self) -> None:
+        """One datagram per wake-up (the loop calls again while more wait). Datagrams the daemon
+        has not caught up with stay in the socket buffer, each with its arrival time: the
+        pipeline's staleness rule, not the read, decides which to drop."""
         sock = self._sock
         if sock is None:
             return
-        for _ in range(MAX_READS_PER_WAKE):
-            try:
-                if self._stamped:
-                    data, anc, _flags, _addr = sock.recvmsg(MAX_DATAGRAM_BYTES, _ANC_BYTES)
-                    t_rx = kernel_receive_us(anc, now_us())
-                else:
-                    data = sock.recv(MAX_DATAGRAM_BYTES)
-                    t_rx = now_us()
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError as exc:  # e.g. an ICMP error reported on the socket: the next read goes on
-                self._warn.warning("UDP receive error on %s: %s", self.url.raw, exc)
-                return
-            self._on_datagram(data, t_rx)
+        try:
+            if self._stamped:
+                data, anc, _flags, _addr = sock.recvmsg(MAX_DATAGRAM_BYTES, _ANC_BYTES)
+                t_rx = kernel_receive_us(anc, now_us())
+            else:
+                data = sock.recv(MAX_DATAGRAM_BYTES)
+                t_rx = now_us()
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError as exc:  # e.g. an ICMP error reported on the socket: the next read goes on
+            self._warn.warning("UDP receive error on %s: %s", self.url.raw, exc)
+            return
+        self._on_datagram(data, t_rx)
 
     def _on_datagram(self, data: bytes, t_rx: int | None = None) -> None:
         """One datagram; t_rx: when it arrived (µs since the epoch; now when not given)."""

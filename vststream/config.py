@@ -120,7 +120,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
                             lambda v: None if 1 <= v <= 1000 else "must be from 1 to 1000"),
         "restart_sources": Key(bool, True, "reopen a source that fails or ends, with a capped backoff"),
         "busy_poll": Key(bool, False, "spin the event loop between frames while input flows (one core stays "
-                         "busy): a CPU that idles between frames runs label + solve up to 2x slower "
+                         "busy): a CPU that idles between frames runs label + solve 1.6-1.8x slower "
                          "(docs/latency.md)"),
     },
     "calibration": {

@@ -479,7 +479,7 @@ class Daemon:
     async def _busy_poll(self, pipeline: Pipeline) -> None:
         """``pipeline.busy_poll``: keep the event loop running (a zero-timeout poll per turn) while
         frames arrive, so the CPU never drops into an idle state between frames. Measured on a
-        2-core VM: label + solve of a frame after a 4 ms idle gap took 2x as long as back to back
+        2-core VM: label + solve of a frame after a 4 ms idle gap took 1.6-1.8x as long as back to back
         (docs/latency.md). After ``BUSY_POLL_IDLE_S`` without input it sleeps between checks: a
         daemon with a silent source costs nothing."""
         log.info("busy polling between frames while input flows (one core stays busy)")

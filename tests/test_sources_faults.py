@@ -105,6 +105,23 @@ async def test_udp_receive_time_is_the_kernels_arrival_time() -> None:
     assert udp.kernel_receive_us([(socket.SOL_SOCKET, udp._SO_TIMESTAMPNS, far)], 10**16) == 10**16
 
 
+async def test_udp_without_add_reader_uses_the_loops_datagram_transport(monkeypatch: pytest.MonkeyPatch) -> None:
+    """An event loop without ``add_reader`` (Windows' proactor) still receives: through the
+    loop's datagram transport, receive time = read time."""
+    loop = asyncio.get_running_loop()
+
+    def no_reader(*_args: object) -> None:
+        raise NotImplementedError
+
+    monkeypatch.setattr(loop, "add_reader", no_reader)
+    async with UdpSource.from_url(SourceUrl.parse("udp://127.0.0.1:0")) as src:
+        assert src.bound is not None
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+            tx.sendto(_msg(9), src.bound)
+            frame = await _next(src)
+    assert frame.frame == 9  # type: ignore[attr-defined]
+
+
 async def test_udp_ipv6_loopback() -> None:
     try:
         probe = socket.socket(socket.AF_INET6, socket.SOCK_DGRAM)

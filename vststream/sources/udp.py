@@ -78,6 +78,20 @@ def kernel_receive_us(ancdata: list[tuple[int, int, bytes]], now: int) -> int:
     return now
 
 
+class _Protocol(asyncio.DatagramProtocol):
+    """Event loops without ``add_reader`` (Windows' proactor): the loop's own datagram transport,
+    receive time = when the datagram is read."""
+
+    def __init__(self, source: UdpSource) -> None:
+        self.source = source
+
+    def datagram_received(self, data: bytes, addr: tuple[str | int, ...]) -> None:
+        self.source._on_datagram(data)
+
+    def error_received(self, exc: Exception) -> None:
+        self.source._warn.warning("UDP receive error on %s: %s", self.source.url.raw, exc)
+
+
 class UdpSource(Source):
     URL_FORMS: ClassVar[tuple[str, ...]] = (
         "udp://HOST:PORT",
@@ -111,6 +125,7 @@ class UdpSource(Source):
             self._family = socket.AF_INET6 if g.version == 6 else socket.AF_INET
         self._channel = FrameChannel(self.queue_frames)
         self._sock: socket.socket | None = None
+        self._transport: asyncio.BaseTransport | None = None  # the fallback without add_reader
         self._stamped = False  # the kernel stamps arrival times (SO_TIMESTAMPNS)
         self._warn = RateLimitedLog(log)
         self.bound: tuple[str, int] | None = None
@@ -159,9 +174,13 @@ class UdpSource(Source):
                 self._stamped = True
             except OSError:
                 log.info("no kernel receive timestamps on %s: receive time is when it is read", self.url.raw)
-        self._sock = sock
-        loop.add_reader(sock.fileno(), self._on_readable)
         name = sock.getsockname()
+        try:
+            loop.add_reader(sock.fileno(), self._on_readable)
+            self._sock = sock
+        except NotImplementedError:
+            self._stamped = False
+            self._transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), sock=sock)
         self.bound = (str(name[0]), int(name[1]))
         log.info("listening for VSTM datagrams on %s:%d", *self.bound)
 
@@ -216,4 +235,7 @@ class UdpSource(Source):
                 asyncio.get_running_loop().remove_reader(self._sock.fileno())
             self._sock.close()
             self._sock = None
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
         self._channel.close()

@@ -1,5 +1,6 @@
 """``pipeline.busy_poll`` spins only while input flows: once the sources fall silent the task
-sleeps between checks (a daemon with a silent source costs nothing)."""
+sleeps between checks (a daemon with a silent source costs nothing), and while a frame is in the
+worker thread it checks once a millisecond (spinning would hold the GIL the worker needs)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import time
 from types import SimpleNamespace
 from typing import Any, cast
 
-from vststream.daemon import BUSY_POLL_IDLE_S, Daemon
+from vststream.daemon import BUSY_POLL_IDLE_S, BUSY_POLL_WORKER_PAUSE_S, Daemon
 
 
 class _CountingSlot:
@@ -26,13 +27,18 @@ class _CountingSlot:
 
 def test_busy_poll_spins_while_frames_flow_and_rests_when_they_stop() -> None:
     slot = _CountingSlot()
-    pipeline = cast(Any, SimpleNamespace(slots=[slot]))
+    pipeline = cast(Any, SimpleNamespace(slots=[slot], in_worker=0))
     daemon = cast(Any, Daemon.__new__(Daemon))
 
-    async def run() -> tuple[int, int]:
+    async def run() -> tuple[int, int, int]:
         task = asyncio.create_task(Daemon._busy_poll(daemon, pipeline))
         await asyncio.sleep(0.3)
         spinning = slot.reads
+        pipeline.in_worker = 1  # a frame in the worker thread: the loop checks once a millisecond
+        before = slot.reads
+        await asyncio.sleep(0.3)
+        in_worker = slot.reads - before
+        pipeline.in_worker = 0
         slot.flowing = False
         await asyncio.sleep(BUSY_POLL_IDLE_S + 0.2)  # the idle threshold passes
         before = slot.reads
@@ -41,10 +47,11 @@ def test_busy_poll_spins_while_frames_flow_and_rests_when_they_stop() -> None:
         resting = slot.reads - before
         task.cancel()
         assert time.monotonic() - t0 >= 0.5
-        return spinning, resting
+        return spinning, in_worker, resting
 
-    spinning, resting = asyncio.run(run())
+    spinning, in_worker, resting = asyncio.run(run())
     # spinning: a check per loop turn (tens of thousands a second here); resting: one every
     # BUSY_POLL_IDLE_S / 4 (10 in 0.5 s), whatever the machine's load
-    assert spinning > 200
+    assert spinning > 1000
+    assert in_worker <= 0.3 / BUSY_POLL_WORKER_PAUSE_S + 100
     assert resting <= 0.5 / (BUSY_POLL_IDLE_S / 4) + 3

@@ -49,6 +49,8 @@ DRAIN_TIMEOUT_S = 0.3
 LOOP_LAG_PERIOD_S = 0.01
 #: ``pipeline.busy_poll`` stops spinning after this long without input (s).
 BUSY_POLL_IDLE_S = 0.2
+#: ... and checks this often (s) while a frame is in the worker thread.
+BUSY_POLL_WORKER_PAUSE_S = 0.001
 #: GIL switch interval with a processing thread (Python's default is 5 ms, longer than a frame).
 GIL_SWITCH_INTERVAL_S = 0.0005
 #: Young-generation threshold of the garbage collector once the daemon runs (Python's default is
@@ -481,7 +483,8 @@ class Daemon:
         frames arrive, so the CPU never drops into an idle state between frames. Measured on a
         2-core VM: label + solve of a frame after a 4 ms idle gap took 1.6-1.8x as long as back to back
         (docs/latency.md). After ``BUSY_POLL_IDLE_S`` without input it sleeps between checks: a
-        daemon with a silent source costs nothing."""
+        daemon with a silent source costs nothing. While a frame is in the worker thread it
+        pauses too."""
         log.info("busy polling between frames while input flows (one core stays busy)")
         seen = -1
         last = time.monotonic()
@@ -491,7 +494,14 @@ class Daemon:
             if n != seen:
                 seen = n
                 last = now
-            await asyncio.sleep(0.0 if now - last < BUSY_POLL_IDLE_S else BUSY_POLL_IDLE_S / 4)
+            if now - last >= BUSY_POLL_IDLE_S:
+                await asyncio.sleep(BUSY_POLL_IDLE_S / 4)
+            elif pipeline.in_worker:
+                # a slow frame (a boot) runs in the worker thread: spinning would take the GIL from
+                # it (measured 1.5x slower); the loop wakes for its result anyway
+                await asyncio.sleep(BUSY_POLL_WORKER_PAUSE_S)
+            else:
+                await asyncio.sleep(0.0)
 
     def _announce(self, subjects: Sequence[Subject]) -> None:
         names = ", ".join(s.name for s in subjects)

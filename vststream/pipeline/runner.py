@@ -233,6 +233,9 @@ class Pipeline:
         self.frames_out = 0
         self.frames_processed = 0
         self.frames_inline = 0
+        #: frames being processed in a worker thread now (``daemon``'s busy polling pauses: its
+        #: spinning would hold the GIL the worker needs)
+        self.in_worker = 0
         self.dropped_process = 0
         #: of those, frames dropped unprocessed because they were stale (``STALE_AFTER_US``)
         self.dropped_stale = 0
@@ -492,7 +495,10 @@ class Pipeline:
         inline = False
 
         def submit(frame: MarkerFrame) -> tuple[MarkerFrame, int, asyncio.Future[tuple[PoseFrame, int, int]]]:
-            return frame, now_us(), loop.run_in_executor(executor, _timed_process, proc, frame)
+            fut = loop.run_in_executor(executor, _timed_process, proc, frame)
+            self.in_worker += 1
+            fut.add_done_callback(self._worker_done)
+            return frame, now_us(), fut
 
         pending: tuple[MarkerFrame, int, asyncio.Future[tuple[PoseFrame, int, int]]] | None = None
         try:
@@ -532,6 +538,9 @@ class Pipeline:
         finally:
             if pending is not None:
                 pending[2].cancel()
+
+    def _worker_done(self, _fut: asyncio.Future[tuple[PoseFrame, int, int]]) -> None:
+        self.in_worker -= 1
 
     async def _process_remote(self, r_i: int) -> None:
         """Label + solve in a child process; the loop writes each frame to its pipe and reads the

@@ -88,17 +88,27 @@ async def test_udp_receive_time_is_the_kernels_arrival_time() -> None:
 
     if udp._SO_TIMESTAMPNS is None:
         pytest.skip("no SO_TIMESTAMPNS on this platform")
+    # The kernel turns receive stamping on lazily (a deferred static key) when the first socket
+    # asks for it: on a machine where no socket had it on, the first datagrams may be stamped
+    # when read. A few tries, each one datagram kept 80 ms in the buffer, until the stamp holds.
+    waits: list[int] = []
     async with UdpSource.from_url(SourceUrl.parse("udp://127.0.0.1:0")) as src:
         assert src.bound is not None
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
-            t_sent = now_us()
-            tx.sendto(_msg(7), src.bound)
-            time.sleep(0.08)  # the event loop is blocked: the datagram waits in the kernel
-            t_read = now_us()
-            frame = await _next(src)
-    assert frame.frame == 7  # type: ignore[attr-defined]
-    t_rx = frame.t_receive_us  # type: ignore[attr-defined]
-    assert t_sent - 1000 <= t_rx <= t_read - 60_000  # stamped on arrival, not when read
+            for i in range(10):
+                t_sent = now_us()
+                tx.sendto(_msg(i), src.bound)
+                time.sleep(0.08)  # the event loop is blocked: the datagram waits in the kernel
+                t_read = now_us()
+                frame = await _next(src)
+                assert frame.frame == i  # type: ignore[attr-defined]
+                t_rx = frame.t_receive_us  # type: ignore[attr-defined]
+                assert t_rx >= t_sent - 1000
+                waits.append(t_read - t_rx)
+                if t_rx <= t_read - 60_000:
+                    break  # stamped on arrival, not when read
+                await asyncio.sleep(0.05)
+    assert waits[-1] >= 60_000, waits
     # no stamp, or one from the future or far past (a clock step): the read time
     assert udp.kernel_receive_us([], 123) == 123
     far = struct.pack("@ll", 10, 0)

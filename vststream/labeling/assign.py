@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 from numba import njit
+from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
 FloatArray = npt.NDArray[np.float64]
@@ -180,10 +181,11 @@ def assign(
     )
     if rows.size == 0:
         return _empty(r)
-    ri, ci = _solve(cost, cols.size, float(gate))
     if backend == "numba":
+        ri, ci = _solve(cost, cols.size, float(gate))
         out_col, out_d2, amb = _finish_numba(cost, ri, ci, rows, cols, cand, r, float(gate), float(ratio), float(floor))
     else:
+        ri, ci = linear_sum_assignment(cost)  # the reference: scipy on the whole block
         out_col, out_d2, amb = _finish_numpy(cost, ri, ci, rows, cols, cand, r, float(gate), float(ratio), float(floor))
     return Assignment(col=out_col, d2=out_d2, ambiguous=amb)
 

@@ -7,6 +7,7 @@ in another process on loopback. Prints the figures of issue 5's Targets section.
     python benchmarks/bench_e2e.py --clients-impl raw   # a minimal RFC 6455 reader (cheaper per message)
     python benchmarks/bench_e2e.py --only 1000x10 --profile-daemon /tmp/d.prof   # where the daemon's time goes
     python benchmarks/bench_e2e.py --busy-poll          # the daemon spins between frames (pipeline.busy_poll)
+    python benchmarks/bench_e2e.py --pin-daemon 0       # the daemon alone on CPU 0, emitter and clients elsewhere
 
 Scenarios: ``240x1`` (240 Hz, 1 client), ``1000x10``, ``240x200``, ``soak`` (120 Hz, 500 clients, RSS at
 start and end), ``stall`` (1000 Hz, 9 readers + 1 client that stops reading after 500 frames).
@@ -39,6 +40,7 @@ import subprocess
 import sys
 import time
 import urllib.request
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -260,6 +262,21 @@ def _pcts(values: np.ndarray, qs: tuple[float, ...]) -> list[float]:
     return [round(float(np.percentile(values, q)), 3) for q in qs] if values.size else []
 
 
+def _pinned(args: argparse.Namespace, *, daemon: bool) -> Callable[[], None] | None:
+    """``--pin-daemon CPU``: the daemon runs on that CPU alone, the emitter and the clients on the
+    others (Linux ``sched_setaffinity``), so the daemon's figures are not the machine's contention."""
+    if args.pin_daemon is None or not hasattr(os, "sched_setaffinity"):
+        return None
+    cpu = int(args.pin_daemon)
+    others = sorted(os.sched_getaffinity(0) - {cpu}) or [cpu]
+    cpus = {cpu} if daemon else set(others)
+
+    def pin() -> None:
+        os.sched_setaffinity(0, cpus)
+
+    return pin
+
+
 def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: argparse.Namespace,
                  stall: bool = False) -> dict[str, object]:
     """One scenario. The emitter runs once, without a break: ``--warmup-seconds`` of frames first
@@ -277,6 +294,7 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
         [sys.executable, *prefix, "-m", "vststream", "serve", "--source", f"udp://127.0.0.1:{src_port}",
          "--ws", f"127.0.0.1:{ws_port}", "--log-level", "warning"],
         cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        preexec_fn=_pinned(args, daemon=True),
     )
     warm = int(rate * args.warmup_seconds)
     n_frames = int(rate * seconds)
@@ -291,7 +309,7 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
         clients = subprocess.Popen(
             [sys.executable, __file__, "--client-mode", "--port", str(ws_port), "--n-clients", str(n_clients),
              "--clients-impl", args.clients_impl, "--stall-after", "500" if stall else "0"],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, preexec_fn=_pinned(args, daemon=False),
         )
         assert clients.stdout is not None and clients.stdin is not None
         line = clients.stdout.readline()
@@ -300,7 +318,7 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
         emit = subprocess.Popen(
             [sys.executable, str(EMIT), "--transport", "udp", "--to", f"127.0.0.1:{src_port}", "--scenario", "walk",
              "--ghosts", "3", "--rate", str(rate), "--frames", str(warm + n_frames), "--seed", "1"],
-            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=_pinned(args, daemon=False),
         )
         # the window starts when the daemon has received the warm-up frames
         m0 = _metrics(ws_port)
@@ -367,6 +385,7 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
     worst = min(per_client) if per_client else 0
     out: dict[str, object] = {
         "scenario": name, "rate_hz": rate, "clients": n_clients, "busy_poll": bool(args.busy_poll),
+        "pin_daemon": args.pin_daemon,
         "seconds": round(wall, 1),
         "load_avg_1m": round(os.getloadavg()[0], 2),
         "emitted": n_frames, "received_by_daemon": int(sent_in), "published": int(published),
@@ -417,6 +436,8 @@ def main() -> int:
     ap.add_argument("--warmup-seconds", type=float, default=2.0,
                     help="frames emitted before the measured window (boot and warm-up), same emitter run")
     ap.add_argument("--processing", choices=["thread", "process", "inline"], default="thread")
+    ap.add_argument("--pin-daemon", type=int, default=None, metavar="CPU",
+                    help="run the daemon alone on this CPU, the emitter and clients on the others (Linux)")
     ap.add_argument("--busy-poll", action="store_true",
                     help="the daemon spins between frames (pipeline.busy_poll): no idle-CPU slowdown, one core busy")
     ap.add_argument("--queue-frames", type=int, default=2, help="pipeline.queue_frames of the daemon")

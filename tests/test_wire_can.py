@@ -123,6 +123,23 @@ def test_foreign_and_short_frames_are_counted() -> None:
     assert asm.counters.foreign == 2 and asm.counters.corrupt == 1
 
 
+def test_a_stray_piece_never_turns_the_next_real_frame_away() -> None:
+    """A corrupt HEADER opens no slot; a stray POINT opens one that, dropped, does not mark its
+    frame10 as done: the real frame that later uses that frame10 is assembled. (Found by the
+    property test below: a zero HEADER for frame10 673 made frame 100 001 stale.)"""
+    asm = cf.CanFrameAssembler()
+    corrupt_header = (cf.CAN_ID_PREFIX << 24) | (673 << 12)  # frame number 0 in the payload: corrupt
+    assert asm.feed(corrupt_header, b"\x00" * 8, True) == []
+    assert asm.open_frames == 0 and asm.counters.corrupt == 1
+    stray_point = cf.make_id(cf.Kind.POINT, 100_002, 0)  # frame10 of 100 002, nothing else follows
+    assert asm.feed(stray_point, b"\x00" * 8, True) == []
+    out = _feed(asm, cf.encode_can(_pts(9), frame=100_000))
+    out += _feed(asm, cf.encode_can(_pts(10), frame=100_001))
+    out += _feed(asm, cf.encode_can(_pts(11), frame=100_002))
+    assert [o.frame for o in out] == [100_000, 100_001, 100_002]
+    assert asm.counters.lost == 1  # the stray piece's slot
+
+
 @settings(max_examples=200)
 @given(st.lists(st.tuples(st.integers(0, 2**29 - 1), st.binary(max_size=8), st.booleans()), max_size=300))
 def test_random_can_frames_never_raise_and_stay_bounded(msgs: list[tuple[int, bytes, bool]]) -> None:

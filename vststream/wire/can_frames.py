@@ -20,7 +20,9 @@ payloads (little-endian)::
 A capture frame is HEADER, TIME, N POINTs and (with ids) ceil(N/4) IDS frames. The assembler emits
 it once every piece has arrived (any order). A capture frame that is still incomplete when a newer
 one completes, or when more than ``MAX_OPEN_FRAMES`` are open, is dropped and counted in ``lost``;
-duplicates are ignored and counted; pieces of an already emitted or dropped frame are ``stale``.
+duplicates are ignored and counted; pieces of an already emitted frame, or of a dropped one whose
+HEADER had arrived, are ``stale``. A piece that fails its checks opens no frame, and a dropped frame
+that never had a HEADER (perhaps opened by a stray piece) does not hold its frame number back.
 Residuals are not carried (they are NaN after CAN).
 """
 
@@ -223,6 +225,12 @@ class CanFrameAssembler:
         if frame10 in self._recent and frame10 not in self._open:
             c.stale += 1
             return []
+        payload = bytes(data)
+        if kind == _HEADER_KIND:
+            frame, n, flags, _ = _HEADER.unpack(payload)
+            if n > MAX_POINTS or frame % FRAME10_MOD != frame10 or index != 0:
+                c.corrupt += 1  # rejected before it opens a slot: garbage never holds a frame number
+                return []
         slot = self._open.get(frame10)
         if slot is None:
             slot = _Open(frame10=frame10)
@@ -230,7 +238,6 @@ class CanFrameAssembler:
             while len(self._open) > MAX_OPEN_FRAMES:
                 oldest = next(iter(self._open))
                 self._drop(oldest)
-        payload = bytes(data)
         if kind == _POINT:
             if index in slot.points:
                 c.duplicates += 1
@@ -240,10 +247,6 @@ class CanFrameAssembler:
                 return []
             slot.points[index] = payload
         elif kind == _HEADER_KIND:
-            frame, n, flags, _ = _HEADER.unpack(payload)
-            if n > MAX_POINTS or frame % FRAME10_MOD != frame10 or index != 0:
-                c.corrupt += 1
-                return []
             if slot.n is not None:
                 c.duplicates += 1
                 return []
@@ -275,8 +278,11 @@ class CanFrameAssembler:
         return [self._build(slot)]
 
     def _drop(self, frame10: int) -> None:
-        self._open.pop(frame10, None)
-        self._recent.append(frame10)
+        slot = self._open.pop(frame10, None)
+        if slot is not None and slot.n is not None:
+            # its late pieces are stale; a slot that never had a header may have been opened by a
+            # stray piece, and marking its frame10 would turn the next real frame with it away
+            self._recent.append(frame10)
         self.counters.lost += 1
 
     def _build(self, slot: _Open) -> CanAssembled:

@@ -476,24 +476,33 @@ def _det3(a: FloatArray, i: int, j: int, k: int) -> float:  # pragma: no cover -
 
 
 @njit
-def nb_mirrored(rel_m: FloatArray, rel_p: FloatArray, chiral_min: float) -> bool:  # pragma: no cover - compiled
-    """``reacquire.mirrored``: whether points (K, 3) about the joint centre are a mirror image of
-    the model's (K, 3), by the handedness of the model's widest triple (cofactor determinants)."""
-    k = rel_m.shape[0]
+def _mirror_image(rel_m: FloatArray, mi: IntArray, rel_p: FloatArray, pi: IntArray, n: int,
+                  chiral_min: float) -> bool:  # pragma: no cover - compiled
+    """Whether points rel_p[pi[:n]] are a mirror image of model markers rel_m[mi[:n]] (both about
+    the joint centre): the handedness of the model's widest triple (cofactor determinants)."""
     best = 0.0
     sign = 0.0
-    for a in range(k):
-        na = np.sqrt(rel_m[a, 0] ** 2 + rel_m[a, 1] ** 2 + rel_m[a, 2] ** 2)
-        for b in range(a + 1, k):
-            nb = np.sqrt(rel_m[b, 0] ** 2 + rel_m[b, 1] ** 2 + rel_m[b, 2] ** 2)
-            for c in range(b + 1, k):
-                nc = np.sqrt(rel_m[c, 0] ** 2 + rel_m[c, 1] ** 2 + rel_m[c, 2] ** 2)
-                det_m = _det3(rel_m, a, b, c)
+    for a in range(n):
+        for b in range(a + 1, n):
+            for c in range(b + 1, n):
+                ma, mb, mc = mi[a], mi[b], mi[c]
+                det_m = _det3(rel_m, ma, mb, mc)
+                na = np.sqrt(rel_m[ma, 0] ** 2 + rel_m[ma, 1] ** 2 + rel_m[ma, 2] ** 2)
+                nb = np.sqrt(rel_m[mb, 0] ** 2 + rel_m[mb, 1] ** 2 + rel_m[mb, 2] ** 2)
+                nc = np.sqrt(rel_m[mc, 0] ** 2 + rel_m[mc, 1] ** 2 + rel_m[mc, 2] ** 2)
                 scale = na * nb * nc
                 if scale > 0 and abs(det_m) / scale > max(best, chiral_min):
                     best = abs(det_m) / scale
-                    sign = det_m * _det3(rel_p, a, b, c)
+                    sign = det_m * _det3(rel_p, pi[a], pi[b], pi[c])
     return sign < 0
+
+
+@njit
+def nb_mirrored(rel_m: FloatArray, rel_p: FloatArray, chiral_min: float) -> bool:  # pragma: no cover - compiled
+    """``reacquire.mirrored``: whether points (K, 3) about the joint centre are a mirror image of
+    the model's (K, 3), row for row."""
+    rows = np.arange(rel_m.shape[0])
+    return _mirror_image(rel_m, rows, rel_p, rows, rel_m.shape[0], chiral_min)
 
 
 @njit
@@ -796,6 +805,7 @@ def nb_segment_combos(
     idx = np.zeros(k, dtype=np.int64)
     combo = np.empty(k, dtype=np.int64)
     sel = np.empty(k, dtype=np.int64)
+    picked = np.empty(k, dtype=np.int64)  # the points of the selected markers, in order
     f = 0
     for t in range(total):
         r = t
@@ -831,27 +841,9 @@ def nb_segment_combos(
         if worst > tol_mm:
             continue
         if ns >= 3:
-            best = 0.0
-            sign = 0.0
             for a in range(ns):
-                for b in range(a + 1, ns):
-                    for c in range(b + 1, ns):
-                        ma, mb, mc = sel[a], sel[b], sel[c]
-                        det_m = (rel_m[ma, 0] * (rel_m[mb, 1] * rel_m[mc, 2] - rel_m[mb, 2] * rel_m[mc, 1])
-                                 - rel_m[ma, 1] * (rel_m[mb, 0] * rel_m[mc, 2] - rel_m[mb, 2] * rel_m[mc, 0])
-                                 + rel_m[ma, 2] * (rel_m[mb, 0] * rel_m[mc, 1] - rel_m[mb, 1] * rel_m[mc, 0]))
-                        na = np.sqrt(rel_m[ma, 0] ** 2 + rel_m[ma, 1] ** 2 + rel_m[ma, 2] ** 2)
-                        nb = np.sqrt(rel_m[mb, 0] ** 2 + rel_m[mb, 1] ** 2 + rel_m[mb, 2] ** 2)
-                        nc = np.sqrt(rel_m[mc, 0] ** 2 + rel_m[mc, 1] ** 2 + rel_m[mc, 2] ** 2)
-                        scale = na * nb * nc
-                        if scale > 0 and abs(det_m) / scale > max(best, chiral_min):
-                            best = abs(det_m) / scale
-                            pa, pb, pc = combo[ma], combo[mb], combo[mc]
-                            det_p = (rel_p[pa, 0] * (rel_p[pb, 1] * rel_p[pc, 2] - rel_p[pb, 2] * rel_p[pc, 1])
-                                     - rel_p[pa, 1] * (rel_p[pb, 0] * rel_p[pc, 2] - rel_p[pb, 2] * rel_p[pc, 0])
-                                     + rel_p[pa, 2] * (rel_p[pb, 0] * rel_p[pc, 1] - rel_p[pb, 1] * rel_p[pc, 0]))
-                            sign = det_m * det_p
-            if sign < 0:
+                picked[a] = combo[sel[a]]
+            if _mirror_image(rel_m, sel, rel_p, picked, ns, chiral_min):
                 continue
         cost = 0.0
         for a in range(ns):

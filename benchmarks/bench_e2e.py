@@ -58,6 +58,17 @@ LAT_RE = re.compile(rb'"latency_us":(\{[^}]*\})')
 # client process
 
 
+def _parse(data: bytes) -> tuple[int, int, int, int]:
+    """Frame number, latency_us.total, t_publish_us, t_capture_us of a frame message (-1 = absent;
+    frame -1: not a frame message)."""
+    head = data[:400]
+    m = FRAME_RE.search(head)
+    if m is None or not head.startswith(b'{"type":"frame"'):
+        return (-1, -1, -1, -1)
+    t, p, c = TOTAL_RE.search(head), PUB_RE.search(head), CAP_RE.search(head)
+    return (int(m.group(1)), int(t.group(1)) if t else -1, int(p.group(1)) if p else -1, int(c.group(1)) if c else -1)
+
+
 class _RawClient(asyncio.Protocol):
     """A minimal RFC 6455 client: handshake, unmasked server frames, answers ping and close."""
 
@@ -137,23 +148,27 @@ async def _client_main(args: argparse.Namespace) -> None:
     probe = 1 if stall_after > 0 and n > 1 else 0  # the client whose per-stage latencies are kept
     conns: list[object] = []
 
+    seen: dict[bytes, tuple[int, int, int, int]] = {}
+
     def handler(i: int, stall: bool) -> object:
         def on_message(data: bytes) -> None:
-            head = data[:400]
-            m = FRAME_RE.search(head)
-            if m is None or not head.startswith(b'{"type":"frame"'):
-                return
             t_rx = time.time_ns() // 1000
-            fr = int(m.group(1))
+            # every client of a scenario gets the same bytes for a frame: parse them once
+            parsed = seen.get(data)
+            if parsed is None:
+                parsed = _parse(data)
+                if len(seen) > 4096:
+                    seen.clear()
+                seen[data] = parsed
+            fr, total, pub, capture = parsed
+            if fr < 0:
+                return
             frames[i].append(fr)
-            t = TOTAL_RE.search(head)
-            totals[i].append(int(t.group(1)) if t else -1)
-            p = PUB_RE.search(head)
-            e2e[i].append(t_rx - int(p.group(1)) if p else -1)
-            c = CAP_RE.search(head)
-            cap[i].append(int(p.group(1)) - int(c.group(1)) if p and c else -1)
+            totals[i].append(total)
+            e2e[i].append(t_rx - pub if pub >= 0 else -1)
+            cap[i].append(pub - capture if pub >= 0 and capture >= 0 else -1)
             if i == probe:
-                lat = LAT_RE.search(head)
+                lat = LAT_RE.search(data[:400])
                 if lat:
                     stages.append((fr, json.loads(lat.group(1))))
             if stall and len(frames[i]) == stall_after:
@@ -310,6 +325,7 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
             [sys.executable, __file__, "--client-mode", "--port", str(ws_port), "--n-clients", str(n_clients),
              "--clients-impl", args.clients_impl, "--stall-after", "500" if stall else "0"],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, preexec_fn=_pinned(args, daemon=False),
+            env={**os.environ, "BENCH_E2E_PROFILE_CLIENTS": args.profile_clients},
         )
         assert clients.stdout is not None and clients.stdin is not None
         line = clients.stdout.readline()
@@ -415,6 +431,8 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
         "client_cpu_pct": round(100.0 * res["cpu"] / max(wall, 1e-9), 1),
         "daemon_cpu_pct": round(100.0 * (cpu1 - cpu0) / max(wall, 1e-9), 1),
         "daemon_rss_mb_start_end_max": [round(rss0, 1), round(rss1, 1), round(max(rss_mid or [rss1]), 1)],
+        # sampled once a second; about ten evenly spaced samples show whether it levels off or climbs
+        "daemon_rss_mb_samples": [round(v, 1) for v in rss_mid[:: max(1, len(rss_mid) // 10)]],
     }
     if stall:
         out["stalled_client_frames"] = len(res["frames"][0])
@@ -443,8 +461,16 @@ def main() -> int:
     ap.add_argument("--queue-frames", type=int, default=2, help="pipeline.queue_frames of the daemon")
     ap.add_argument("--profile-daemon", metavar="FILE", default="",
                     help="run the daemon under cProfile and write its profile to FILE (figures are then slower)")
+    ap.add_argument("--profile-clients", metavar="FILE", default="",
+                    help="run the client process under cProfile and write its profile to FILE")
     args = ap.parse_args()
     if args.client_mode:
+        prof = os.environ.get("BENCH_E2E_PROFILE_CLIENTS", "")
+        if prof:
+            import cProfile
+
+            cProfile.runctx("asyncio.run(_client_main(args))", globals(), {"args": args, "asyncio": asyncio}, prof)
+            return 0
         asyncio.run(_client_main(args))
         return 0
     plan = {

@@ -103,6 +103,60 @@ def test_layout_modes() -> None:
     assert full.chain_len[full_body().segment_index("LHand")] == 6 + 3 + 3 + 1 + 2
 
 
+def _two_roots() -> Skeleton:
+    """Two trees in one skeleton, the second root listed between the first tree's segments."""
+    b = SkeletonBuilder("TwoRoots")
+    b.add_segment("R", None, JointType.FREE)
+    b.add_segment("S", None, JointType.FREE)
+    b.add_segment("A", "R", JointType.BALL, pre_position=[100, 0, 0])
+    b.add_segment("B", "S", JointType.HINGE, pre_position=[0, 100, 0])
+    b.add_segment("C", "A", JointType.HARDYSPICER, pre_position=[100, 0, 0])
+    b.add_segment("D", "R", JointType.HINGE, pre_position=[0, 0, 100])
+    for seg in ("R", "S", "A", "B", "C", "D"):
+        b.add_marker(seg + "1", seg, (10, 0, 0))
+    return b.build()
+
+
+@pytest.mark.parametrize("make", [full_body, _partly_locked, _two_roots, lambda: chain(JointType.BALL)])
+def test_elim_order_puts_every_subtree_before_its_segment(make: object) -> None:
+    """elim_order is a permutation of the DOFs, each segment's after all of its descendants', and
+    every subtree's DOFs contiguous: the solver's Cholesky then keeps the normal equations' zeros."""
+    skel = make()  # type: ignore[operator]
+    lay = tangent_layout(skel)
+    order = [int(i) for i in lay.elim_order]
+    assert sorted(order) == list(range(skel.n_dof))
+    pos = {dof: k for k, dof in enumerate(order)}
+    sub = skel.subtree_mask()
+    for s in range(skel.n_segments):
+        own = [pos[i] for i in range(int(skel.dof_start[s]), int(skel.dof_start[s] + skel.dof_count[s]))]
+        below = [pos[i] for t in np.flatnonzero(sub[s]) if t != s
+                 for i in range(int(skel.dof_start[t]), int(skel.dof_start[t] + skel.dof_count[t]))]
+        if own and below:
+            assert max(below) < min(own)
+        span = sorted(below + own)
+        if span:
+            assert span == list(range(span[0], span[0] + len(span)))
+
+
+def test_elim_order_keeps_the_normal_equations_sparse() -> None:
+    """In elim_order the envelope of a tree's coupling pattern (DOFs couple when one's segment is
+    an ancestor of the other's) is much smaller than root first: less Cholesky work per step."""
+    skel = full_body()
+    lay = tangent_layout(skel)
+    sub = skel.subtree_mask()
+    seg = lay.dof_segment
+    coupled = sub[seg][:, seg] | sub[seg][:, seg].T
+
+    def envelope(order: np.ndarray) -> int:
+        c = coupled[np.ix_(order, order)]
+        return sum(i - int(np.argmax(c[i, : i + 1])) for i in range(len(order)))
+
+    natural = envelope(np.arange(skel.n_dof))
+    post = envelope(lay.elim_order)
+    assert natural == skel.n_dof * (skel.n_dof - 1) // 2  # the root couples with everything
+    assert post < 0.6 * natural
+
+
 def test_retract_composes_rotations_on_the_left() -> None:
     skel = chain(JointType.BALL)
     rng = np.random.default_rng(5)

@@ -80,6 +80,10 @@ class TangentLayout:
     chain: (S, D) int64, padded with -1: the DOFs that move segment s (its own and its
         ancestors'), root first; chain_len: (S,).
     marker_in_subtree: (S, M) bool: marker m rides on segment s or one of its descendants.
+    elim_order: (D,) int64, the DOFs with every segment after all of its descendants (a post-order
+        of the tree, each subtree contiguous). Two DOFs couple in the normal equations only when
+        one's segment is an ancestor of the other's, so in this order the Cholesky factor keeps
+        the matrix's zeros (root first, the factor would fill in completely).
     """
 
     dof_segment: IntArray
@@ -89,6 +93,28 @@ class TangentLayout:
     chain: IntArray
     chain_len: IntArray
     marker_in_subtree: BoolArray
+    elim_order: IntArray
+
+
+def _post_order(parent: IntArray) -> list[int]:
+    """Segments with each one after all of its descendants; siblings in index order."""
+    n = parent.shape[0]
+    children: list[list[int]] = [[] for _ in range(n)]
+    roots: list[int] = []
+    for s in range(n):
+        p = int(parent[s])
+        (children[p] if p >= 0 else roots).append(s)
+    out: list[int] = []
+    for r in roots:
+        stack = [(r, 0)]
+        while stack:
+            s, k = stack.pop()
+            if k < len(children[s]):
+                stack.append((s, k + 1))
+                stack.append((children[s][k], 0))
+            else:
+                out.append(s)
+    return out
 
 
 def tangent_layout(skel: Skeleton) -> TangentLayout:
@@ -137,6 +163,10 @@ def tangent_layout(skel: Skeleton) -> TangentLayout:
         chain=chain,
         chain_len=chain_len,
         marker_in_subtree=np.ascontiguousarray(marker_in_subtree),
+        elim_order=np.array(
+            [i for s in _post_order(skel.parent) for i in range(int(skel.dof_start[s]), int(skel.dof_start[s] + skel.dof_count[s]))],
+            dtype=np.int64,
+        ),
     )
 
 

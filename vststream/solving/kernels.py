@@ -398,6 +398,7 @@ def nb_fit(
     rot_mode: IntArray,
     chain: IntArray,
     chain_len: IntArray,
+    elim: IntArray,
     # solver constants
     w_local: FloatArray,
     free: BoolArray,
@@ -479,17 +480,26 @@ def nb_fit(
     nb_build(joint_type, dof_start, dof_count, rot_mode, dof_kind, chain, chain_len, marker_segment, seg_R,
              markers, axis, pivot, observed, used, user_w, w_local, q, qs, free, prior_info, prior_mean,
              hold, H, g, H_geo, True, robust)
+    # The factorisations run in the order elim (every segment after its subtree): a, lo, fst,
+    # rhs and dp are in that order, H, g, delta and the rest in the state's.
+    fr_e = np.empty(d, dtype=np.bool_)
+    ridge_e = np.empty(d)
+    for i in range(d):
+        fr_e[i] = free[elim[i]]
+        ridge_e[i] = ridge[elim[i]]
+    dp = np.empty(d)
     # determinacy at the warm start: marginal variance of every free DOF for unit marker noise
     for i in range(d):
+        ei = elim[i]
         for j in range(d):
-            a[i, j] = H_geo[i, j] if (free[i] and free[j]) else 0.0
-        if free[i]:
-            a[i, i] += ridge[i]
+            a[i, j] = H_geo[ei, elim[j]] if (fr_e[i] and fr_e[j]) else 0.0
+        if fr_e[i]:
+            a[i, i] += ridge_e[i]
         else:
             a[i, i] = 1.0
     fst = np.empty(d, dtype=np.int64)
     nb_envelope(a, fst)
-    nb_cholesky(a, lo, fst, ridge, True)
+    nb_cholesky(a, lo, fst, ridge_e, True)
     # independent blocks (several roots): block b..e-1 when no row from e on reaches before e
     blk_end = np.empty(d, dtype=np.int64)
     end = d
@@ -503,8 +513,9 @@ def nb_fit(
     n_det = 0
     x = np.empty(d)
     for i in range(d):
-        if not free[i]:
-            determined[i] = True
+        ei = elim[i]
+        if not fr_e[i]:
+            determined[ei] = True
             continue
         # column i of L⁻¹: solve L x = e_i (x_j = 0 for j < i)
         var = 0.0
@@ -514,12 +525,12 @@ def nb_fit(
                 t -= lo[r, k] * x[k]
             x[r] = t / lo[r, r]
             var += x[r] * x[r]
-        determined[i] = var <= det_var_max[i]
+        determined[ei] = var <= det_var_max[ei]
         n_free += 1
-        if determined[i]:
+        if determined[ei]:
             n_det += 1
         else:
-            hold[i] = hold_info[i]
+            hold[ei] = hold_info[ei]
     nb_add_hold(dof_start, dof_count, rot_mode, q, hold, H)
     cost = nb_cost(marker_segment, seg_R, markers, observed, used, user_w, w_local, q, qs, free,
                    prior_info, prior_mean, hold, robust)
@@ -529,20 +540,22 @@ def nb_fit(
     while it < max_iter:
         it += 1
         for i in range(d):
+            ei = elim[i]
             for j in range(d):
-                a[i, j] = H[i, j] if (free[i] and free[j]) else 0.0
-            if free[i]:
-                a[i, i] += lam * H[i, i] + damp_floor[i]
-                rhs[i] = g[i]
+                a[i, j] = H[ei, elim[j]] if (fr_e[i] and fr_e[j]) else 0.0
+            if fr_e[i]:
+                a[i, i] += lam * H[ei, ei] + damp_floor[ei]
+                rhs[i] = g[ei]
             else:
                 a[i, i] = 1.0
                 rhs[i] = 0.0
         nb_envelope(a, fst)
-        ok = nb_cholesky(a, lo, fst, ridge, False)
+        ok = nb_cholesky(a, lo, fst, ridge_e, False)
         if ok:
-            nb_chol_solve(lo, fst, rhs, delta)
+            nb_chol_solve(lo, fst, rhs, dp)
             for i in range(d):
-                if not np.isfinite(delta[i]):
+                delta[elim[i]] = dp[i]
+                if not np.isfinite(dp[i]):
                     ok = False
         if not ok:
             lam *= LAMBDA_UP

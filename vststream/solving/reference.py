@@ -141,12 +141,16 @@ def fit_reference(skel: Skeleton, lay: TangentLayout, k: Constants, observed: Fl
     no_hold = np.zeros(d)
     h, g, h_geo = _build(skel, lay, poses, q, qs, k, obs, used, uw, no_hold, robust)
     ff = np.outer(free, free)
+    # factorised in the kernel's order (lay.elim_order: every segment after its subtree)
+    e = lay.elim_order
+    ee = np.ix_(e, e)
     a = np.where(ff, h_geo, 0.0)
     a[np.diag_indices(d)] = np.where(free, np.diag(a) + k.ridge, 1.0)
-    lo_c = cholesky(a, k.ridge, True)
+    lo_c = cholesky(a[ee], k.ridge[e], True)
     assert lo_c is not None
     linv = solve_triangular(lo_c, np.eye(d), lower=True, check_finite=False) if d else np.zeros((0, 0))
-    var = np.sum(linv * linv, axis=0)
+    var = np.empty(d)
+    var[e] = np.sum(linv * linv, axis=0)
     determined = ~free | (var <= k.det_var_max)
     hold = np.where(determined, 0.0, k.hold_info)
     p = state_jacobian(skel, q, lay)
@@ -160,11 +164,12 @@ def fit_reference(skel: Skeleton, lay: TangentLayout, k: Constants, observed: Fl
         a = np.where(ff, h, 0.0)
         a[np.diag_indices(d)] = np.where(free, np.diag(a) + lam * np.diag(h) + k.damp_floor, 1.0)
         rhs = np.where(free, g, 0.0)
-        lo = cholesky(a, k.ridge, False)
+        lo = cholesky(a[ee], k.ridge[e], False)
         delta = None
         if lo is not None:
-            y = solve_triangular(lo, rhs, lower=True, check_finite=False)
-            delta = solve_triangular(lo.T, y, lower=False, check_finite=False)
+            y = solve_triangular(lo, rhs[e], lower=True, check_finite=False)
+            delta = np.empty(d)
+            delta[e] = solve_triangular(lo.T, y, lower=False, check_finite=False)
             if not np.all(np.isfinite(delta)):
                 delta = None
         if delta is None:

@@ -141,7 +141,7 @@ class Solver:
         lay = self.layout
         self._const: tuple[Any, ...] = (
             np.ascontiguousarray(lay.dof_kind), np.ascontiguousarray(lay.rot_mode), np.ascontiguousarray(lay.chain),
-            np.ascontiguousarray(lay.chain_len), k.w_local, k.free, k.lock_value, k.q_default, k.prior_info,
+            np.ascontiguousarray(lay.chain_len), np.ascontiguousarray(lay.elim_order), k.w_local, k.free, k.lock_value, k.q_default, k.prior_info,
             k.prior_mean, k.hold_info, k.damp_floor, k.step_scale, k.step_limit, k.ridge, k.det_var_max, k.own_needed,
         )
         self._mdn = (skel.n_markers, skel.n_dof, skel.n_segments)

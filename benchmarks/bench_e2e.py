@@ -434,6 +434,13 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
         # sampled once a second; about ten evenly spaced samples show whether it levels off or climbs
         "daemon_rss_mb_samples": [round(v, 1) for v in rss_mid[:: max(1, len(rss_mid) // 10)]],
     }
+    if args.dump:
+        # per frame of the probe client: frame number, latency_us.total and its stages, for plots
+        probe_i = 1 if stall and n_clients > 1 else 0
+        rows = {fr: lat for fr, lat in res["stages"]}
+        with open(f"{args.dump}.{name}.jsonl", "w") as fh:
+            for fr, tot in zip(res["frames"][probe_i], res["totals"][probe_i], strict=True):
+                fh.write(json.dumps({"frame": fr, "total": tot, "stages": rows.get(fr, {})}) + "\n")
     if stall:
         out["stalled_client_frames"] = len(res["frames"][0])
         out["stalled_clients_aborted"] = int(m1.get("vststream_ws_stalled_total", 0.0))
@@ -461,6 +468,8 @@ def main() -> int:
     ap.add_argument("--queue-frames", type=int, default=2, help="pipeline.queue_frames of the daemon")
     ap.add_argument("--profile-daemon", metavar="FILE", default="",
                     help="run the daemon under cProfile and write its profile to FILE (figures are then slower)")
+    ap.add_argument("--dump", metavar="PREFIX", default="",
+                    help="write PREFIX.SCENARIO.jsonl: every frame the probe client got, with its latency stages")
     ap.add_argument("--profile-clients", metavar="FILE", default="",
                     help="run the client process under cProfile and write its profile to FILE")
     args = ap.parse_args()

@@ -28,7 +28,7 @@ import asyncio
 import contextlib
 import logging
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Awaitable, Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -160,6 +160,10 @@ class _Merger:
             t_receive_us=min(f.t_receive_us for f in frames),
             source_id="+".join(f.source_id for f in frames),
         )
+
+
+#: A frame's result on its way back from the worker thread or the child: (pose, t_start, t_end).
+_Future = asyncio.Future[tuple[PoseFrame, int, int]]
 
 
 def _timed_process(proc: Processor, frame: MarkerFrame) -> tuple[PoseFrame, int, int]:
@@ -494,62 +498,64 @@ class Pipeline:
         budget = self.inline_budget_us
         inline = False
 
-        def submit(frame: MarkerFrame) -> tuple[MarkerFrame, int, asyncio.Future[tuple[PoseFrame, int, int]]]:
+        def submit(frame: MarkerFrame) -> _Future:
             fut = loop.run_in_executor(executor, _timed_process, proc, frame)
             self.in_worker += 1
             fut.add_done_callback(self._worker_done)
-            return frame, now_us(), fut
+            return fut
 
-        pending: tuple[MarkerFrame, int, asyncio.Future[tuple[PoseFrame, int, int]]] | None = None
-        try:
-            while True:
-                if pending is None:
-                    try:
-                        frame = await ch.get()
-                    except ChannelClosed:
-                        return
-                    if await self._skip_stale(r_i, frame, ch):
-                        continue
-                    if inline and not lock.locked():
-                        cost = self._run_inline(proc, frame)
-                        if cost is None:
-                            continue
-                        if cost > budget:
-                            inline = False
-                        if len(ch):
-                            await asyncio.sleep(0)  # let the sockets run before the next frame
-                        continue
-                    pending = submit(frame)
-                frame, t_submit, fut = pending
-                pending = None
-                try:
-                    pose, t_start, t_end = await fut
-                except Exception:
-                    self._process_failed(frame)
-                    continue
-                t_back = now_us()
-                if auto:
-                    inline = t_end - t_start <= budget
-                if not inline:
-                    nxt = self._next_fresh(r_i, ch)
-                    if nxt is not None:
-                        pending = submit(nxt)
-                self._processed(frame, pose, t_submit, t_start, t_end, t_back)
-        finally:
-            if pending is not None:
-                pending[2].cancel()
+        async def ran_inline(frame: MarkerFrame) -> bool:
+            nonlocal inline
+            if not inline or lock.locked():
+                return False
+            cost = self._run_inline(proc, frame)
+            if cost is None:
+                return True
+            if cost > budget:
+                inline = False
+            if len(ch):
+                await asyncio.sleep(0)  # let the sockets run before the next frame
+            return True
 
-    def _worker_done(self, _fut: asyncio.Future[tuple[PoseFrame, int, int]]) -> None:
+        def send_next(t_start: int, t_end: int) -> bool:
+            nonlocal inline
+            if auto:
+                inline = t_end - t_start <= budget
+            return not inline
+
+        await self._pipelined(r_i, submit, ran_inline, send_next)
+
+    def _worker_done(self, _fut: _Future) -> None:
         self.in_worker -= 1
 
     async def _process_remote(self, r_i: int) -> None:
         """Label + solve in a child process; the loop writes each frame to its pipe and reads the
         answer when the pipe is readable. The next frame is sent before the current one is
         published, so the child works while the loop fans out."""
-        ch = self._channels[r_i]
         proc: Any = self.routes[r_i].processor
         lock = self._route_locks[r_i]
-        pending: tuple[MarkerFrame, int, asyncio.Future[tuple[PoseFrame, int, int]]] | None = None
+
+        async def wait_for_swap(_frame: MarkerFrame) -> bool:
+            if lock.locked():  # a model swap is being sent: frames wait for it
+                async with lock:
+                    pass
+            return False
+
+        await self._pipelined(r_i, proc.submit, wait_for_swap, lambda _s, _e: not lock.locked())
+
+    async def _pipelined(
+        self,
+        r_i: int,
+        submit: Callable[[MarkerFrame], _Future],
+        handled: Callable[[MarkerFrame], Awaitable[bool]],
+        send_next: Callable[[int, int], bool],
+    ) -> None:
+        """The loop of the worker and child-process modes: a fresh frame from the route's channel
+        goes to ``submit`` (unless ``handled(frame)`` took it), its result is awaited, and, when
+        ``send_next(t_start, t_end)`` says so, the next waiting frame is submitted before this
+        one is published."""
+        ch = self._channels[r_i]
+        pending: tuple[MarkerFrame, int, _Future] | None = None
         try:
             while True:
                 if pending is None:
@@ -559,10 +565,9 @@ class Pipeline:
                         return
                     if await self._skip_stale(r_i, frame, ch):
                         continue
-                    if lock.locked():  # a model swap is being sent: frames wait for it
-                        async with lock:
-                            pass
-                    pending = (frame, now_us(), proc.submit(frame))
+                    if await handled(frame):
+                        continue
+                    pending = (frame, now_us(), submit(frame))
                 frame, t_submit, fut = pending
                 pending = None
                 try:
@@ -571,10 +576,10 @@ class Pipeline:
                     self._process_failed(frame)
                     continue
                 t_back = now_us()
-                if not lock.locked():
+                if send_next(t_start, t_end):
                     nxt = self._next_fresh(r_i, ch)
                     if nxt is not None:
-                        pending = (nxt, now_us(), proc.submit(nxt))
+                        pending = (nxt, now_us(), submit(nxt))
                 self._processed(frame, pose, t_submit, t_start, t_end, t_back)
         finally:
             if pending is not None:

@@ -29,6 +29,7 @@ emitter (and with other sessions): the figures are what this machine gave; quote
 from __future__ import annotations
 
 import argparse
+import array
 import asyncio
 import base64
 import json
@@ -38,6 +39,7 @@ import socket
 import struct
 import subprocess
 import sys
+import tempfile
 import time
 import urllib.request
 from collections.abc import Callable
@@ -139,10 +141,12 @@ class _RawClient(asyncio.Protocol):
 async def _client_main(args: argparse.Namespace) -> None:
     n = args.n_clients
     # per client, per frame message: frame number, latency_us.total, publish→receive (µs)
-    frames: list[list[int]] = [[] for _ in range(n)]
-    totals: list[list[int]] = [[] for _ in range(n)]
-    e2e: list[list[int]] = [[] for _ in range(n)]
-    cap: list[list[int]] = [[] for _ in range(n)]  # publish − capture (µs): includes the socket queue
+    # compact (8 bytes a value, no int objects): 500 clients x 72 000 frames of a 10-minute soak
+    # would otherwise hold ~150 million Python ints in this process
+    frames = [array.array("q") for _ in range(n)]
+    totals = [array.array("q") for _ in range(n)]
+    e2e = [array.array("q") for _ in range(n)]
+    cap = [array.array("q") for _ in range(n)]  # publish − capture (µs): includes the socket queue
     stages: list[tuple[int, dict[str, int]]] = []  # (frame, latency_us) of the probe client
     stall_after = args.stall_after
     probe = 1 if stall_after > 0 and n > 1 else 0  # the client whose per-stage latencies are kept
@@ -216,7 +220,13 @@ async def _client_main(args: argparse.Namespace) -> None:
         tr.abort()  # type: ignore[attr-defined]
     for t in tasks:
         t.cancel()
-    out = {"frames": frames, "totals": totals, "e2e": e2e, "cap": cap, "stages": stages, "cpu": time.process_time()}
+    # the per-frame values go through a file (one array each, clients one after another), the rest
+    # as one JSON line
+    counts = [len(f) for f in frames]
+    np.savez(args.result_file, counts=np.array(counts, dtype=np.int64),
+             **{k: np.concatenate([np.frombuffer(a, dtype=np.int64) for a in v]) if n else np.zeros(0, np.int64)
+                for k, v in (("frames", frames), ("totals", totals), ("e2e", e2e), ("cap", cap))})
+    out = {"stages": stages, "cpu": time.process_time()}
     sys.stdout.write("RESULT " + json.dumps(out) + "\n")
     sys.stdout.flush()
 
@@ -299,6 +309,8 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
     Figures cover the frames of the window only (frame numbers ``warm`` .. ``warm + n - 1``), so
     the subject's boot (~100 ms of label + solve, once per stream) is outside them."""
     src_port = _free_port(socket.SOCK_DGRAM)
+    fd, result_file = tempfile.mkstemp(prefix="bench_e2e_clients_", suffix=".npz")
+    os.close(fd)
     ws_port = _free_port(socket.SOCK_STREAM)
     env = {k: v for k, v in os.environ.items() if not k.startswith("VSTSTREAM_")}
     env["VSTSTREAM_PIPELINE_PROCESSING"] = args.processing
@@ -323,7 +335,8 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
                 time.sleep(0.1)
         clients = subprocess.Popen(
             [sys.executable, __file__, "--client-mode", "--port", str(ws_port), "--n-clients", str(n_clients),
-             "--clients-impl", args.clients_impl, "--stall-after", "500" if stall else "0"],
+             "--clients-impl", args.clients_impl, "--stall-after", "500" if stall else "0",
+             "--result-file", result_file],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, preexec_fn=_pinned(args, daemon=False),
             env={**os.environ, "BENCH_E2E_PROFILE_CLIENTS": args.profile_clients},
         )
@@ -362,7 +375,13 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
                 break
         clients.wait(timeout=60)
         res = json.loads(res_line[7:])
+        with np.load(result_file) as z:
+            bounds = np.concatenate([[0], np.cumsum(z["counts"])])
+            for key in ("frames", "totals", "e2e", "cap"):
+                res[key] = [z[key][bounds[i] : bounds[i + 1]] for i in range(n_clients)]
     finally:
+        if os.path.exists(result_file):
+            os.unlink(result_file)
         if emit is not None and emit.poll() is None:
             emit.kill()
         daemon.terminate()
@@ -379,20 +398,23 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
     sent_in = sum(v for k, v in m1.items() if k.startswith("vststream_frames_in_total")) - sum(
         v for k, v in m0.items() if k.startswith("vststream_frames_in_total"))
     readers = list(range(1, n_clients)) if stall else list(range(n_clients))
-    tot_l: list[int] = []
-    e2e_l: list[int] = []
-    cap_l: list[int] = []
+    tot_l: list[np.ndarray] = []
+    e2e_l: list[np.ndarray] = []
+    cap_l: list[np.ndarray] = []
     per_client = []
     for i in readers:
-        fr = np.asarray(res["frames"][i], dtype=np.int64)
+        fr = res["frames"][i]
         inside = (fr >= lo) & (fr < hi)
         per_client.append(int(np.unique(fr[inside]).size))
-        tot_l.extend(np.asarray(res["totals"][i], dtype=np.int64)[inside].tolist())
-        e2e_l.extend(np.asarray(res["e2e"][i], dtype=np.int64)[inside].tolist())
-        cap_l.extend(np.asarray(res["cap"][i], dtype=np.int64)[inside].tolist())
-    tot = np.array([v for v in tot_l if v >= 0], dtype=float) / 1000.0
-    e2e = np.array([v for v in e2e_l if v >= 0], dtype=float) / 1000.0
-    capl = np.array([v for v in cap_l if v >= 0], dtype=float) / 1000.0
+        tot_l.append(res["totals"][i][inside])
+        e2e_l.append(res["e2e"][i][inside])
+        cap_l.append(res["cap"][i][inside])
+
+    def valid_ms(parts: list[np.ndarray]) -> np.ndarray:
+        v = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+        return v[v >= 0].astype(float) / 1000.0
+
+    tot, e2e, capl = valid_ms(tot_l), valid_ms(e2e_l), valid_ms(cap_l)
     stage_vals: dict[str, list[int]] = {}
     for fr_no, lat in res["stages"]:
         if lo <= fr_no < hi:
@@ -410,6 +432,9 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
         "worst_client_frames": worst,
         "worst_client_pct_of_emitted": round(100.0 * worst / n_frames, 3) if n_frames else 0.0,
         "ws_client_drops": int(d("vststream_ws_client_dropped_total")),
+        # clients the server aborted because they stopped reading (the stall scenario's one, or a
+        # client process that could not keep up)
+        "ws_clients_aborted": int(d("vststream_ws_stalled_total")),
         "total_ms_p50_p99_p999_max": _pcts(tot, (50, 99, 99.9, 100)),
         "publish_to_client_ms_p50_p99": _pcts(e2e, (50, 99)),
         # publish − capture time, less its smallest value (the emitter's capture clock starts before
@@ -440,7 +465,7 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
         rows = {fr: lat for fr, lat in res["stages"]}
         with open(f"{args.dump}.{name}.jsonl", "w") as fh:
             for fr, tot in zip(res["frames"][probe_i], res["totals"][probe_i], strict=True):
-                fh.write(json.dumps({"frame": fr, "total": tot, "stages": rows.get(fr, {})}) + "\n")
+                fh.write(json.dumps({"frame": int(fr), "total": int(tot), "stages": rows.get(int(fr), {})}) + "\n")
     if stall:
         out["stalled_client_frames"] = len(res["frames"][0])
         out["stalled_clients_aborted"] = int(m1.get("vststream_ws_stalled_total", 0.0))
@@ -453,6 +478,7 @@ def main() -> int:
     ap.add_argument("--port", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--n-clients", type=int, default=1, help=argparse.SUPPRESS)
     ap.add_argument("--stall-after", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--result-file", default="", help=argparse.SUPPRESS)
     ap.add_argument("--clients-impl", choices=["websockets", "raw"], default="websockets",
                     help="client side: the websockets library, or a minimal RFC 6455 reader (cheaper)")
     ap.add_argument("--only", action="append", choices=["240x1", "1000x10", "240x200", "soak", "stall"])

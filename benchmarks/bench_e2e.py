@@ -378,7 +378,8 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
         with np.load(result_file) as z:
             bounds = np.concatenate([[0], np.cumsum(z["counts"])])
             for key in ("frames", "totals", "e2e", "cap"):
-                res[key] = [z[key][bounds[i] : bounds[i + 1]] for i in range(n_clients)]
+                whole = z[key]  # each z[key] reads the file again: once per key
+                res[key] = [whole[bounds[i] : bounds[i + 1]] for i in range(n_clients)]
     finally:
         if os.path.exists(result_file):
             os.unlink(result_file)

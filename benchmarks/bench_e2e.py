@@ -60,6 +60,11 @@ LAT_RE = re.compile(rb'"latency_us":(\{[^}]*\})')
 # client process
 
 
+def _probe_client(stall: bool, n_clients: int) -> int:
+    """The client whose per-stage latencies are kept (not the one that stalls)."""
+    return 1 if stall and n_clients > 1 else 0
+
+
 def _parse(data: bytes) -> tuple[int, int, int, int]:
     """Frame number, latency_us.total, t_publish_us, t_capture_us of a frame message (-1 = absent;
     frame -1: not a frame message)."""
@@ -149,7 +154,7 @@ async def _client_main(args: argparse.Namespace) -> None:
     cap = [array.array("q") for _ in range(n)]  # publish − capture (µs): includes the socket queue
     stages: list[tuple[int, dict[str, int]]] = []  # (frame, latency_us) of the probe client
     stall_after = args.stall_after
-    probe = 1 if stall_after > 0 and n > 1 else 0  # the client whose per-stage latencies are kept
+    probe = _probe_client(stall_after > 0, n)
     conns: list[object] = []
 
     seen: dict[bytes, tuple[int, int, int, int]] = {}
@@ -336,9 +341,8 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
         clients = subprocess.Popen(
             [sys.executable, __file__, "--client-mode", "--port", str(ws_port), "--n-clients", str(n_clients),
              "--clients-impl", args.clients_impl, "--stall-after", "500" if stall else "0",
-             "--result-file", result_file],
+             "--result-file", result_file, "--profile-clients", args.profile_clients],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, preexec_fn=_pinned(args, daemon=False),
-            env={**os.environ, "BENCH_E2E_PROFILE_CLIENTS": args.profile_clients},
         )
         assert clients.stdout is not None and clients.stdin is not None
         line = clients.stdout.readline()
@@ -462,7 +466,7 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
     }
     if args.dump:
         # per frame of the probe client: frame number, latency_us.total and its stages, for plots
-        probe_i = 1 if stall and n_clients > 1 else 0
+        probe_i = _probe_client(stall, n_clients)
         rows = {fr: lat for fr, lat in res["stages"]}
         with open(f"{args.dump}.{name}.jsonl", "w") as fh:
             for fr, tot in zip(res["frames"][probe_i], res["totals"][probe_i], strict=True):
@@ -501,11 +505,10 @@ def main() -> int:
                     help="run the client process under cProfile and write its profile to FILE")
     args = ap.parse_args()
     if args.client_mode:
-        prof = os.environ.get("BENCH_E2E_PROFILE_CLIENTS", "")
-        if prof:
+        if args.profile_clients:
             import cProfile
 
-            cProfile.runctx("asyncio.run(_client_main(args))", globals(), {"args": args, "asyncio": asyncio}, prof)
+            cProfile.runctx("asyncio.run(_client_main(args))", globals(), {"args": args}, args.profile_clients)
             return 0
         asyncio.run(_client_main(args))
         return 0

@@ -120,11 +120,15 @@ def default_processor_factory(subjects: Sequence[Subject]) -> Processor:
 
 
 def _warm_up(proc: Any, skeletons: Sequence[Skeleton]) -> None:
-    """Run the processor over a few frames of the models' neutral poses before the stream starts.
+    """Run the processor over a few frames of the models' neutral poses, then over a short simulated
+    walk, before the stream starts.
 
     The first frames load (or compile) the numba kernels and fill caches: hundreds of ms that would
-    otherwise be published as the first real frame's solve time. The caller then resets every
-    subject, so the stream starts from nothing.
+    otherwise be published as the first real frame's solve time. The neutral frames load the boot's
+    kernels; the walk (occlusion, ghosts) those that only tracking uses: losing and searching a
+    segment, the second round, the chain search. Without it, the first tracked frame of the real
+    stream loaded them, 30-70 ms on the event loop. The caller then resets every subject, so the
+    stream starts from nothing.
     """
     from vststream.frames import MarkerFrame
     from vststream.kinematics import forward
@@ -137,11 +141,28 @@ def _warm_up(proc: Any, skeletons: Sequence[Skeleton]) -> None:
     t0 = time.perf_counter()
     for i in range(WARM_UP_FRAMES):
         proc.process(MarkerFrame.create(points, frame=i, t_capture_us=i * 4167, t_receive_us=0))
-    log.debug("processor warmed up in %.0f ms", (time.perf_counter() - t0) * 1e3)
+    t1 = time.perf_counter()
+    n_walk = 0
+    if skeletons:
+        try:
+            from vststream.sim import Simulator, preset
+
+            sim = Simulator([(f"warm{k}", s) for k, s in enumerate(skeletons)],
+                            preset("target", frames=WARM_UP_WALK_FRAMES, seed=1))
+            for i in range(WARM_UP_WALK_FRAMES):
+                f = sim.frame(i).to_marker_frame()
+                proc.process(dataclasses.replace(f, frame=WARM_UP_FRAMES + i))
+                n_walk += 1
+        except Exception as exc:  # a model the simulator cannot move: the neutral frames did what they could
+            log.debug("warm-up walk stopped after %d frames: %s", n_walk, exc)
+    log.debug("processor warmed up: %d neutral frames in %.0f ms, %d walking frames in %.0f ms", WARM_UP_FRAMES,
+              (t1 - t0) * 1e3, n_walk, (time.perf_counter() - t1) * 1e3)
 
 
-#: Frames a throwaway processor sees before the real one starts (compiles and caches the kernels).
+#: Frames of the models' neutral poses a throwaway processor sees before the real one starts.
 WARM_UP_FRAMES = 5
+#: Then frames of a simulated walk (240 Hz): enough to boot and then lose and find segments.
+WARM_UP_WALK_FRAMES = 120
 
 
 def default_source_factory(url: str) -> Callable[[], Source]:

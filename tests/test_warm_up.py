@@ -1,0 +1,65 @@
+"""The daemon's processor is warmed up before the stream starts: in a fresh interpreter, no numba
+kernel is loaded (or compiled) while the first real frames of a simulated walk are labeled and
+solved. A kernel loaded then costs tens of ms on the event loop, on the first tracked frame.
+
+The check runs in a subprocess: in the test process other tests have long loaded every kernel.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SCRIPT = textwrap.dedent(
+    """
+    import importlib, json, pkgutil, sys
+    from numba.core.registry import CPUDispatcher
+    import vststream
+    from vststream import daemon
+    from vststream.sim import Simulator, preset
+
+    dispatchers = {}
+    for info in pkgutil.walk_packages(vststream.__path__, "vststream."):
+        if info.name.endswith("__main__"):
+            continue
+        mod = importlib.import_module(info.name)
+        for name, obj in vars(mod).items():
+            if isinstance(obj, CPUDispatcher):
+                dispatchers[obj.py_func.__module__ + "." + name] = obj
+
+    def loaded():
+        return {k: len(d.overloads) for k, d in dispatchers.items()}
+
+    subjects = daemon.load_subjects(["demo"])
+    proc = daemon.default_processor_factory(subjects)
+    after_warm_up = loaded()
+    sim = Simulator(subjects[0].skeleton, preset(sys.argv[1], frames=400, seed=7))
+    late = {}
+    for i in range(400):
+        proc.process(sim.frame(i).to_marker_frame())
+        for k, n in loaded().items():
+            if n != after_warm_up[k] and k not in late:
+                late[k] = i
+    print(json.dumps({"dispatchers": len(dispatchers), "used": sum(1 for n in after_warm_up.values() if n),
+                      "late": late}))
+    """
+)
+
+
+def _run(preset_name: str) -> dict[str, object]:
+    out = subprocess.run([sys.executable, "-c", SCRIPT, preset_name], cwd=ROOT, capture_output=True, text=True,
+                         timeout=300, check=True)
+    result: dict[str, object] = json.loads(out.stdout.strip().splitlines()[-1])
+    return result
+
+
+def test_no_kernel_is_loaded_while_the_first_frames_stream() -> None:
+    res = _run("stress-occlusion")
+    assert isinstance(res["dispatchers"], int) and res["dispatchers"] > 20  # the scan found the kernels
+    assert isinstance(res["used"], int) and res["used"] > 20  # and the warm-up loaded most of them
+    assert res["late"] == {}, f"kernels first loaded during the stream (name: frame): {res['late']}"

@@ -136,3 +136,33 @@ def test_swap_pairs_are_the_symmetric_wrist_markers() -> None:
     ref = forward(skel, skel.zero_state()).markers[0]
     pairs = {(skel.marker_names[a], skel.marker_names[b]) for a, b, _ in _swap_pairs(skel, groups, ref, 12.0)}
     assert pairs == {("LWRA", "LWRB"), ("RWRA", "RWRB")}  # heel/toe, thigh/knee: not exchangeable
+
+
+def test_swing_breaks_a_tie_between_equivalent_angles_by_the_prior() -> None:
+    """A marker on a Hardy-Spicer segment's long axis points the same way at (a, b) and at
+    (a + π, π − b): the warm start is the one nearer the joint's mean, not the one the last bits
+    of the error sums happen to favour (the grid lists (−120°, −150°) before (60°, −30°))."""
+    from vststream.kinematics import JointType, SkeletonBuilder, forward
+    from vststream.labeling.chains import _swing
+
+    b = SkeletonBuilder("Arm")
+    b.add_segment("Root", None, JointType.FREE)
+    b.add_segment("Arm", "Root", JointType.HARDYSPICER, pre_position=[0, 0, 0], axis_pair=[0, 1, 0, 1, 0, 0])
+    b.add_marker("R1", "Root", (0, 50, 0))
+    b.add_marker("R2", "Root", (50, 0, 0))
+    b.add_marker("TIP", "Arm", (0, 0, -200))  # on the axis (x) of neither DOF: the long axis z
+    skel = b.build()
+    s = skel.segment_names.index("Arm")
+    k = int(skel.dof_start[s])
+    q = skel.zero_state()
+    fk = forward(skel, q)
+    target = q.copy()
+    target[k:k + 2] = [np.pi / 3, -np.pi / 6]
+    pts = forward(skel, target).markers[0][[2]]
+    centre = fk.seg2world_t[0][0] + fk.seg2world_R[0][0] @ skel.pre_t[s]
+    out = _swing(skel, s, q, fk.seg2world_R[0], centre, fk.markers[0][[2]], pts)
+    np.testing.assert_allclose(out[k:k + 2], [np.pi / 3, -np.pi / 6], atol=1e-12)
+    # both are exact: the partner turns the marker onto the same point
+    partner = q.copy()
+    partner[k:k + 2] = [np.pi / 3 - np.pi, -5 * np.pi / 6]  # (a + π, π − b), wrapped
+    np.testing.assert_allclose(forward(skel, partner).markers[0][2], pts[0], atol=1e-9)

@@ -188,6 +188,9 @@ def _hypotheses(
 
 #: Starting angles (rad) tried per DOF of a Hinge or Hardy-Spicer joint by ``_swing``.
 SWING_GRID = np.linspace(-np.pi, np.pi, 12, endpoint=False)
+#: grid angles whose squared marker error is within this fraction (and mm²) of the best are a tie.
+SWING_TIE = 1e-9
+SWING_TIE_MM2 = 1e-6
 
 
 def _swing(skel: Skeleton, s: int, q: FloatArray, seg_R: FloatArray, centre: FloatArray, model: FloatArray,
@@ -245,6 +248,17 @@ def _swing(skel: Skeleton, s: int, q: FloatArray, seg_R: FloatArray, centre: Flo
     x = np.einsum("ij,bjk,kl->bil", j2w, joint_R(grid), local)  # (B, 3, K)
     err = np.sum((x - b.T[None, :, :]) ** 2, axis=(1, 2))
     best = int(np.argmin(err))
+    # grid angles that fit equally (a Hardy-Spicer joint at (a, b) and at (a + π, π − b) differs by a
+    # half turn about the segment's axis, which maps markers placed symmetric about it onto each
+    # other): the one nearest the joint's prior mean, never the last bits of the sums (the current
+    # angles, entry 0, stay when they are among them)
+    tie = np.flatnonzero(err <= err[best] * (1.0 + SWING_TIE) + SWING_TIE_MM2)
+    if tie.size > 1 and tie[0] != 0:
+        mean = np.asarray(skel.mean, dtype=np.float64)[k:k + grid.shape[1]]
+        dev = np.angle(np.exp(1j * (grid[tie] - mean[None, :])))
+        best = int(tie[int(np.argmin(np.sum(dev * dev, axis=1)))])
+    elif tie[0] == 0:
+        best = 0
     if best == 0:
         return q
     out[k:k + grid.shape[1]] = grid[best]

@@ -505,3 +505,45 @@ def test_iterations_zero_returns_the_sanitised_warm_start(solver: Solver) -> Non
     assert res.iterations == 0 and not res.converged
     np.testing.assert_array_equal(res.q, q)
     assert res.rms_mm < 1e-9
+
+
+@pytest.mark.parametrize("skel_name", ["body", "locked", "two_roots", "free", "ball", "hardyspicer", "hinge", "dummy"])
+def test_normal_equations_equal_the_reference(skel_name: str) -> None:
+    """The kernel sums H, g and H_geo from subtree moments; the reference sums Jᵀ W J per marker."""
+    from vststream.kinematics.jacobian import KIND_TRANS, nb_dof_axes, nb_forward
+    from vststream.solving import reference
+    from vststream.solving.kernels import nb_build
+
+    joints = {"free": JointType.FREE, "ball": JointType.BALL, "hardyspicer": JointType.HARDYSPICER,
+              "hinge": JointType.HINGE, "dummy": JointType.DUMMY}
+    skel = chain(joints[skel_name]) if skel_name in joints else {
+        "body": BODY, "locked": _locked_body(), "two_roots": _stack(BODY, _locked_body())}[skel_name]
+    s = Solver(skel, hold_sd_rad=0.3)
+    k, lay = s.constants, s.layout
+    d, n, m = skel.n_dof, skel.n_segments, skel.n_markers
+    trans = np.flatnonzero(lay.dof_kind == KIND_TRANS)
+    rng = np.random.default_rng(31)
+    for trial in range(6):
+        q = skel.zero_state() + rng.normal(0, 0.4, d)
+        if trans.size:  # far from the world origin too (the kernel takes moments about a marker)
+            q[trans] += rng.normal(0, 3000.0, trans.size)
+        qs = q + rng.normal(0, 0.05, d)
+        obs = forward(skel, q).markers[0] + rng.normal(0, 3.0, (m, 3))
+        used = rng.random(m) > 0.25
+        user_w = rng.uniform(0.5, 2.0, m)
+        hold = np.where(rng.random(d) < 0.3, 4.0, 0.0)
+        robust = 0.0 if trial % 2 else 4.0
+        h_ref, g_ref, geo_ref = reference._build(skel, lay, forward(skel, q), q, qs, k, obs, used, user_w, hold, robust)
+        seg_r, seg_t = np.empty((n, 3, 3)), np.empty((n, 3))
+        jnt_r, jnt_t, mk = np.empty((n, 3, 3)), np.empty((n, 3)), np.empty((m, 3))
+        nb_forward(skel.parent, skel.joint_type, skel.dof_start, skel.pre_R, skel.pre_t, skel.post_R, skel.post_t,
+                   skel.axes, skel.marker_segment, skel.marker_local, q, seg_r, seg_t, jnt_r, jnt_t, mk)
+        axis, pivot = np.zeros((d, 3)), np.zeros((d, 3))
+        nb_dof_axes(skel.joint_type, skel.dof_start, skel.axes, lay.rot_mode, q, jnt_r, jnt_t, axis, pivot)
+        h, g, geo = np.empty((d, d)), np.empty(d), np.empty((d, d))
+        nb_build(skel.parent, skel.joint_type, skel.dof_start, skel.dof_count, lay.rot_mode, lay.dof_kind, lay.chain,
+                 lay.chain_len, skel.marker_segment, seg_r, mk, axis, pivot, obs, used, user_w, k.w_local, q, qs,
+                 k.free, k.prior_info, k.prior_mean, hold, h, g, geo, True, robust)
+        # moments about one point cancel in the last digits: ~1e-11 of the largest entry at 3 m
+        for got, ref in ((h, h_ref), (g, g_ref), (geo, geo_ref)):
+            np.testing.assert_allclose(got, ref, rtol=0, atol=1e-10 * max(float(np.abs(ref).max()), 1.0))

@@ -106,6 +106,7 @@ def nb_cost(
 
 @njit
 def nb_build(
+    parent: IntArray,
     joint_type: IntArray,
     dof_start: IntArray,
     dof_count: IntArray,
@@ -135,26 +136,47 @@ def nb_build(
     robust: float,
 ) -> None:
     """Normal equations at the current state into H (D, D), g (D,); with want_geo also the
-    unweighted data-only H_geo = Σ Jᵀ J over the used markers (for the determinacy test)."""
+    unweighted data-only H_geo = Σ Jᵀ J over the used markers (for the determinacy test).
+
+    A marker x's Jacobian column for DOF k is c_k(x) = e_k − [x]× a_k (rotation about a_k
+    through p_k: e_k = p_k × a_k; translation along a_k: e_k = a_k, and a_k taken as 0), so
+    Σ_m c_aᵀ W_m c_b over the markers below DOF a's segment needs only that subtree's moments
+    S0 = Σ W, S1 = Σ W [x]×, S2 = Σ [x]×ᵀ W [x]× (and Σ W r, Σ [x]×ᵀ W r for g): one pass over
+    the markers, one up the tree, then 6 products per DOF pair instead of 3 per pair per marker.
+    Positions are taken about the first used marker (smaller moments, less cancellation).
+    """
     d = q.shape[0]
+    n_seg = joint_type.shape[0]
     H[:] = 0.0
     g[:] = 0.0
     if want_geo:
         H_geo[:] = 0.0
-    jm = np.empty((3, d))
-    wj = np.empty((3, d))
+    o0 = 0.0
+    o1 = 0.0
+    o2 = 0.0
+    for m in range(marker_segment.shape[0]):
+        if used[m]:
+            o0 = markers[m, 0]
+            o1 = markers[m, 1]
+            o2 = markers[m, 2]
+            break
+    # subtree moments: S0, S1, S2 (row-major 3x3 each), Σ W r, Σ [x]xᵀ W r; geo: count, Σ x, Σ [x]xᵀ [x]x
+    mom = np.zeros((n_seg, 27))
+    vec = np.zeros((n_seg, 6))
+    geo = np.zeros((n_seg, 13)) if want_geo else np.zeros((0, 13))
     ww = np.empty((3, 3))
     tmp = np.empty((3, 3))
+    wx = np.empty((3, 3))
     for m in range(marker_segment.shape[0]):
         if not used[m]:
             continue
         s = marker_segment[m]
         u = user_w[m]
+        r0 = observed[m, 0] - markers[m, 0]
+        r1 = observed[m, 1] - markers[m, 1]
+        r2 = observed[m, 2] - markers[m, 2]
         if robust > 0.0:  # IRLS weight of the Huber loss
-            e0 = observed[m, 0] - markers[m, 0]
-            e1 = observed[m, 1] - markers[m, 1]
-            e2_ = observed[m, 2] - markers[m, 2]
-            en = np.sqrt(e0 * e0 + e1 * e1 + e2_ * e2_)
+            en = np.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
             if en > robust:
                 u *= robust / en
         # ww = u · R W_local Rᵀ
@@ -164,43 +186,127 @@ def nb_build(
         for i in range(3):
             for j in range(3):
                 ww[i, j] = u * (tmp[i, 0] * seg_R[s, j, 0] + tmp[i, 1] * seg_R[s, j, 1] + tmp[i, 2] * seg_R[s, j, 2])
-        x0 = markers[m, 0]
-        x1 = markers[m, 1]
-        x2 = markers[m, 2]
-        r0 = observed[m, 0] - x0
-        r1 = observed[m, 1] - x1
-        r2 = observed[m, 2] - x2
+        x0 = markers[m, 0] - o0
+        x1 = markers[m, 1] - o1
+        x2 = markers[m, 2] - o2
+        # wx = ww [x]x, [x]x = [[0, -x2, x1], [x2, 0, -x0], [-x1, x0, 0]]
+        for i in range(3):
+            wx[i, 0] = ww[i, 1] * x2 - ww[i, 2] * x1
+            wx[i, 1] = ww[i, 2] * x0 - ww[i, 0] * x2
+            wx[i, 2] = ww[i, 0] * x1 - ww[i, 1] * x0
+        ms = mom[s]
+        for i in range(3):
+            for j in range(3):
+                ms[3 * i + j] += ww[i, j]
+                ms[9 + 3 * i + j] += wx[i, j]
+        for j in range(3):  # S2 += [x]xᵀ wx, [x]xᵀ = −[x]x
+            ms[18 + j] += x2 * wx[1, j] - x1 * wx[2, j]
+            ms[21 + j] += x0 * wx[2, j] - x2 * wx[0, j]
+            ms[24 + j] += x1 * wx[0, j] - x0 * wx[1, j]
         wr0 = ww[0, 0] * r0 + ww[0, 1] * r1 + ww[0, 2] * r2
         wr1 = ww[1, 0] * r0 + ww[1, 1] * r1 + ww[1, 2] * r2
         wr2 = ww[2, 0] * r0 + ww[2, 1] * r1 + ww[2, 2] * r2
+        vs = vec[s]
+        vs[0] += wr0
+        vs[1] += wr1
+        vs[2] += wr2
+        vs[3] += x2 * wr1 - x1 * wr2  # [x]xᵀ wr = wr × x
+        vs[4] += x0 * wr2 - x2 * wr0
+        vs[5] += x1 * wr0 - x0 * wr1
+        if want_geo:
+            gs = geo[s]
+            gs[0] += 1.0
+            gs[1] += x0
+            gs[2] += x1
+            gs[3] += x2
+            # [x]xᵀ [x]x = |x|² I − x xᵀ
+            xx = x0 * x0 + x1 * x1 + x2 * x2
+            gs[4] += xx - x0 * x0
+            gs[5] -= x0 * x1
+            gs[6] -= x0 * x2
+            gs[7] -= x1 * x0
+            gs[8] += xx - x1 * x1
+            gs[9] -= x1 * x2
+            gs[10] -= x2 * x0
+            gs[11] -= x2 * x1
+            gs[12] += xx - x2 * x2
+    for s in range(n_seg - 1, -1, -1):  # a parent's index is smaller than its children's
+        p = parent[s]
+        if p >= 0:
+            for i in range(27):
+                mom[p, i] += mom[s, i]
+            for i in range(6):
+                vec[p, i] += vec[s, i]
+            if want_geo:
+                for i in range(13):
+                    geo[p, i] += geo[s, i]
+    # e_k and a_k of every DOF, about the origin
+    ek = np.empty((d, 3))
+    ak = np.zeros((d, 3))
+    for k in range(d):
+        if dof_kind[k] == KIND_TRANS:
+            ek[k, 0] = axis[k, 0]
+            ek[k, 1] = axis[k, 1]
+            ek[k, 2] = axis[k, 2]
+        else:
+            p0 = pivot[k, 0] - o0
+            p1 = pivot[k, 1] - o1
+            p2 = pivot[k, 2] - o2
+            ek[k, 0] = p1 * axis[k, 2] - p2 * axis[k, 1]
+            ek[k, 1] = p2 * axis[k, 0] - p0 * axis[k, 2]
+            ek[k, 2] = p0 * axis[k, 1] - p1 * axis[k, 0]
+            ak[k, 0] = axis[k, 0]
+            ak[k, 1] = axis[k, 1]
+            ak[k, 2] = axis[k, 2]
+    pv = np.empty(3)
+    qv = np.empty(3)
+    pg = np.empty(3)
+    qg = np.empty(3)
+    for s in range(n_seg):
         n = chain_len[s]
-        for a in range(n):
-            k = chain[s, a]
-            if dof_kind[k] == KIND_TRANS:
-                c0 = axis[k, 0]
-                c1 = axis[k, 1]
-                c2 = axis[k, 2]
-            else:
-                p0 = x0 - pivot[k, 0]
-                p1 = x1 - pivot[k, 1]
-                p2 = x2 - pivot[k, 2]
-                c0 = axis[k, 1] * p2 - axis[k, 2] * p1
-                c1 = axis[k, 2] * p0 - axis[k, 0] * p2
-                c2 = axis[k, 0] * p1 - axis[k, 1] * p0
-            jm[0, a] = c0
-            jm[1, a] = c1
-            jm[2, a] = c2
-            wj[0, a] = ww[0, 0] * c0 + ww[0, 1] * c1 + ww[0, 2] * c2
-            wj[1, a] = ww[1, 0] * c0 + ww[1, 1] * c1 + ww[1, 2] * c2
-            wj[2, a] = ww[2, 0] * c0 + ww[2, 1] * c1 + ww[2, 2] * c2
-            g[k] += c0 * wr0 + c1 * wr1 + c2 * wr2
+        own0 = dof_start[s]
+        ms = mom[s]
         for a in range(n):
             ka = chain[s, a]
+            if ka < own0:
+                continue  # an ancestor's DOF: its own segment's subtree holds these markers too
+            e0 = ek[ka, 0]
+            e1 = ek[ka, 1]
+            e2 = ek[ka, 2]
+            a0 = ak[ka, 0]
+            a1 = ak[ka, 1]
+            a2 = ak[ka, 2]
+            # P = S0 e − S1 a, Q = S1ᵀ e − S2 a
+            for i in range(3):
+                pv[i] = ms[3 * i] * e0 + ms[3 * i + 1] * e1 + ms[3 * i + 2] * e2 - (
+                    ms[9 + 3 * i] * a0 + ms[9 + 3 * i + 1] * a1 + ms[9 + 3 * i + 2] * a2)
+                qv[i] = ms[9 + i] * e0 + ms[12 + i] * e1 + ms[15 + i] * e2 - (
+                    ms[18 + 3 * i] * a0 + ms[18 + 3 * i + 1] * a1 + ms[18 + 3 * i + 2] * a2)
+            vs = vec[s]
+            g[ka] = e0 * vs[0] + e1 * vs[1] + e2 * vs[2] - (a0 * vs[3] + a1 * vs[4] + a2 * vs[5])
+            if want_geo:
+                gs = geo[s]
+                c = gs[0]
+                y0 = gs[1]
+                y1 = gs[2]
+                y2 = gs[3]
+                # G1 = Σ [x]x (from Σ x), G2 = Σ [x]xᵀ [x]x; P = n e − G1 a, Q = G1ᵀ e − G2 a
+                ga0 = y1 * a2 - y2 * a1  # G1 a = (Σ x) × a
+                ga1 = y2 * a0 - y0 * a2
+                ga2 = y0 * a1 - y1 * a0
+                pg[0] = c * e0 - ga0
+                pg[1] = c * e1 - ga1
+                pg[2] = c * e2 - ga2
+                qg[0] = e1 * y2 - e2 * y1 - (gs[4] * a0 + gs[5] * a1 + gs[6] * a2)  # G1ᵀ e = e × Σ x
+                qg[1] = e2 * y0 - e0 * y2 - (gs[7] * a0 + gs[8] * a1 + gs[9] * a2)
+                qg[2] = e0 * y1 - e1 * y0 - (gs[10] * a0 + gs[11] * a1 + gs[12] * a2)
             for b in range(a + 1):
                 kb = chain[s, b]
-                H[ka, kb] += jm[0, a] * wj[0, b] + jm[1, a] * wj[1, b] + jm[2, a] * wj[2, b]
+                H[ka, kb] = (ek[kb, 0] * pv[0] + ek[kb, 1] * pv[1] + ek[kb, 2] * pv[2]
+                             - (ak[kb, 0] * qv[0] + ak[kb, 1] * qv[1] + ak[kb, 2] * qv[2]))
                 if want_geo:
-                    H_geo[ka, kb] += jm[0, a] * jm[0, b] + jm[1, a] * jm[1, b] + jm[2, a] * jm[2, b]
+                    H_geo[ka, kb] = (ek[kb, 0] * pg[0] + ek[kb, 1] * pg[1] + ek[kb, 2] * pg[2]
+                                     - (ak[kb, 0] * qg[0] + ak[kb, 1] * qg[1] + ak[kb, 2] * qg[2]))
     # chains are in increasing DOF order, so only the lower triangle was filled
     for i in range(d):
         for j in range(i):
@@ -477,7 +583,7 @@ def nb_fit(
                q, seg_R, seg_t, jnt_R, jnt_t, markers)
     hold = np.zeros(d)
     nb_dof_axes(joint_type, dof_start, axes, rot_mode, q, jnt_R, jnt_t, axis, pivot)
-    nb_build(joint_type, dof_start, dof_count, rot_mode, dof_kind, chain, chain_len, marker_segment, seg_R,
+    nb_build(parent, joint_type, dof_start, dof_count, rot_mode, dof_kind, chain, chain_len, marker_segment, seg_R,
              markers, axis, pivot, observed, used, user_w, w_local, q, qs, free, prior_info, prior_mean,
              hold, H, g, H_geo, True, robust)
     # The factorisations run in the order elim (every segment after its subtree): a, lo, fst,
@@ -595,7 +701,7 @@ def nb_fit(
                 break
             if it < max_iter:
                 nb_dof_axes(joint_type, dof_start, axes, rot_mode, q, jnt_R, jnt_t, axis, pivot)
-                nb_build(joint_type, dof_start, dof_count, rot_mode, dof_kind, chain, chain_len, marker_segment,
+                nb_build(parent, joint_type, dof_start, dof_count, rot_mode, dof_kind, chain, chain_len, marker_segment,
                          seg_R, markers, axis, pivot, observed, used, user_w, w_local, q, qs, free, prior_info,
                          prior_mean, hold, H, g, H_geo, False, robust)
         else:

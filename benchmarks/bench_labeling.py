@@ -3,6 +3,7 @@
     python benchmarks/bench_labeling.py                      # target, 10 000 frames at 240 Hz
     python benchmarks/bench_labeling.py --preset stress-occlusion --frames 4000
     python benchmarks/bench_labeling.py --all --frames 3000  # target and every stress preset
+    python benchmarks/bench_labeling.py --preset stress-kicks --rate 100 --frames 2000 --labeler-rate 240
 
 Prints, per subject: correct / wrong / missed % of visible markers, false labels, loss events
 (a segment with visible markers none labeled correctly for >= 0.1 s), recovered, unrecovered,
@@ -10,6 +11,8 @@ time to recover p50/p99, marker RMS vs truth against the noise floor sqrt(D / M_
 segment orientation error mean / p99 (deg), and the labeler's counters. Frames before
 ``--settle`` (default 0.5 s, the boot window, whose own target is "labeled within 0.5 s") are
 left out of the pose errors and of the first labeling line; the second line counts every frame.
+``--rate`` simulates at another capture rate; ``--labeler-rate`` gives the labeler a rate of its own
+(default: the simulation's; ``follow``: measured from the frames, as the daemon does).
 """
 
 from __future__ import annotations
@@ -31,13 +34,17 @@ from vststream.sim import Simulator, preset
 from vststream.template import load_demo
 
 
-def run(name: str, frames: int, seed: int, settle_s: float) -> dict[str, object]:
+def run(name: str, frames: int, seed: int, settle_s: float, rate_hz: float | None = None,
+        labeler_rate: str | None = None) -> dict[str, object]:
     skel = compile_model(load_demo())
     cfg = preset(name, frames=frames, seed=seed)
+    if rate_hz is not None:
+        cfg = cfg.replace(rate_hz=rate_hz)
     sim = Simulator(skel, cfg)
     first = sim.frame(0)
     subjects = [(n, skel) for n in first.subject_names]
-    proc = FrameProcessor(subjects, rate_hz=cfg.rate_hz)
+    lab_rate = None if labeler_rate == "follow" else float(labeler_rate) if labeler_rate else cfg.rate_hz
+    proc = FrameProcessor(subjects, rate_hz=lab_rate)
     scores = [SubjectScore(n_segments=skel.n_segments, marker_segment=skel.marker_segment,
                            loss_frames=max(1, round(0.1 * cfg.rate_hz))) for _ in subjects]
     scores_all = [SubjectScore(n_segments=skel.n_segments, marker_segment=skel.marker_segment,
@@ -72,15 +79,15 @@ def run(name: str, frames: int, seed: int, settle_s: float) -> dict[str, object]
     wall = time.perf_counter() - t0
     floor = noise_floor_mm(cfg.noise_mm, skel.n_dof, n_vis / max(n_pose, 1))
     return {"preset": name, "frames": frames, "wall_s": wall, "floor_mm": floor, "scores": scores, "scores_all": scores_all,
-            "stats": proc.stats, "rate": cfg.rate_hz}
+            "stats": proc.stats, "rate": cfg.rate_hz, "labeler_rate": proc.rate_hz}
 
 
 def report(res: dict[str, object]) -> None:
     scores = res["scores"]
     assert isinstance(scores, list)
     rate = float(res["rate"])  # type: ignore[arg-type]
-    print(f"== {res['preset']}: {res['frames']} frames at {rate:g} Hz, {len(scores)} subject(s), "
-          f"{float(res['wall_s']):.1f} s wall (label+solve+scoring)")
+    print(f"== {res['preset']}: {res['frames']} frames at {rate:g} Hz (labeler at {float(res['labeler_rate']):g} Hz),"  # type: ignore[arg-type]
+          f" {len(scores)} subject(s), {float(res['wall_s']):.1f} s wall (label+solve+scoring)")
     for k, sc in enumerate(scores):
         s = sc.summary()
         rec = np.array(sc.recovery_frames, dtype=float) / rate * 1000.0
@@ -106,10 +113,13 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=10_000)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--settle", type=float, default=0.5, help="seconds left out of the pose errors (boot)")
+    ap.add_argument("--rate", type=float, default=None, help="capture rate of the simulation (Hz; default the preset's)")
+    ap.add_argument("--labeler-rate", default=None,
+                    help="the labeler's rate: Hz, or 'follow' (measured from the frames, as the daemon does)")
     args = ap.parse_args()
     names = ["target", "stress-occlusion", "stress-kicks", "stress-two"] if args.all else [args.preset]
     for name in names:
-        report(run(name, args.frames, args.seed, args.settle))
+        report(run(name, args.frames, args.seed, args.settle, args.rate, args.labeler_rate))
     return 0
 
 

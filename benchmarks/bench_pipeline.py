@@ -4,6 +4,7 @@
     python benchmarks/bench_pipeline.py --frames 5000
     python benchmarks/bench_pipeline.py --subjects 1 --gap-ms 3.5 --gap sleep   # paced: idle 3.5 ms before each frame
     python benchmarks/bench_pipeline.py --subjects 1 --gap-ms 3.5 --gap spin    # the same gap, busy-waited
+    python benchmarks/bench_pipeline.py --subjects 1 --rate 1000 --labeler-rate 240   # 1 000 Hz, labeler told 240
 
 Frames come from the simulator's target scenario (1 mm noise, 10 % bursty occlusion, 5 ghosts per
 frame, walking at 240 Hz; ``two`` for several subjects), generated before timing. The first
@@ -17,6 +18,9 @@ machine the wall figures carry other processes' load; the CPU figures are what o
 (``--gap sleep``, the CPU may go idle, as a daemon waiting for its next datagram) or busy-waits
 (``--gap spin``, as with ``pipeline.busy_poll``) that long. Comparing the two shows what idling
 between frames costs on this machine (docs/latency.md).
+
+``--rate`` simulates another capture rate; ``--labeler-rate`` gives the labeler a rate of its own
+(default: the simulation's; ``follow``: measured from the frames, as the daemon does).
 """
 
 from __future__ import annotations
@@ -37,12 +41,13 @@ from vststream.sim import Simulator, preset
 from vststream.template import load_demo
 
 
-def _frames(n_subjects: int, frames: int, seed: int) -> list:
+def _frames(n_subjects: int, frames: int, seed: int, rate_hz: float) -> list:
     skel = compile_model(load_demo())
     if n_subjects == 1:
-        cfg = preset("target", frames=frames, seed=seed)
+        cfg = preset("target", frames=frames, seed=seed, rate_hz=rate_hz)
     else:
-        cfg = preset("stress-two", frames=frames, seed=seed, subjects=n_subjects, subject_spacing_mm=1200.0)
+        cfg = preset("stress-two", frames=frames, seed=seed, subjects=n_subjects, subject_spacing_mm=1200.0,
+                     rate_hz=rate_hz)
     sim = Simulator(skel, cfg)
     first = sim.frame(0)
     return [skel, list(first.subject_names), [sim.frame(i).to_marker_frame() for i in range(frames)]]
@@ -60,11 +65,12 @@ def _pause(gap_s: float, mode: str) -> None:
 
 
 def bench(n_subjects: int, frames: int, warmup: int, repeats: int, seed: int, gap_s: float = 0.0,
-          gap_mode: str = "sleep") -> dict[str, float]:
-    skel, names, mfs = _frames(n_subjects, frames + warmup, seed)
+          gap_mode: str = "sleep", rate_hz: float = 240.0, labeler_rate: str | None = None) -> dict[str, float]:
+    skel, names, mfs = _frames(n_subjects, frames + warmup, seed, rate_hz)
+    lab_rate = None if labeler_rate == "follow" else float(labeler_rate) if labeler_rate else rate_hz
     runs = []
     for _ in range(repeats):
-        proc = FrameProcessor([(n, skel) for n in names], rate_hz=240.0)
+        proc = FrameProcessor([(n, skel) for n in names], rate_hz=lab_rate)
         for f in mfs[:warmup]:
             proc.process(f)
         wall = np.empty(frames)
@@ -105,14 +111,19 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--gap-ms", type=float, default=0.0, help="pause before each timed frame (ms)")
     ap.add_argument("--gap", choices=["sleep", "spin"], default="sleep", help="how the pause is spent")
+    ap.add_argument("--rate", type=float, default=240.0, help="capture rate of the simulation (Hz)")
+    ap.add_argument("--labeler-rate", default=None,
+                    help="the labeler's rate: Hz, or 'follow' (measured from the frames, as the daemon does)")
     args = ap.parse_args()
     print(f"cpu count {os.cpu_count()}, load average {os.getloadavg()[0]:.2f}, frames {args.frames} x {args.repeats} repeats"
-          + (f", {args.gap_ms} ms {args.gap} before each frame" if args.gap_ms > 0 else ", back to back"))
+          + (f", {args.gap_ms} ms {args.gap} before each frame" if args.gap_ms > 0 else ", back to back")
+          + f", {args.rate:g} Hz, labeler at {args.labeler_rate or args.rate}")
     print("wall = elapsed time (includes other processes on a shared machine); cpu = this thread's CPU time")
     print("subjects markers | frames/s wall | frames/s cpu | process() wall p50/p99 us | cpu p50/p99 us"
           " | label p50/p99 us | solve p50/p99 us | tracking")
     for ns in (int(x) for x in args.subjects.split(",")):
-        r = bench(ns, args.frames, args.warmup, args.repeats, args.seed, args.gap_ms / 1000.0, args.gap)
+        r = bench(ns, args.frames, args.warmup, args.repeats, args.seed, args.gap_ms / 1000.0, args.gap, args.rate,
+                  args.labeler_rate)
         print(f"{int(r['subjects']):8d} {int(r['markers']):7d} | {r['fps']:13.0f} | {r['cpu_fps']:12.0f}"
               f" | {r['wall_p50']:7.0f} / {r['wall_p99']:6.0f} | {r['cpu_p50']:6.0f} / {r['cpu_p99']:6.0f}"
               f" | {r['label_p50']:6.0f} / {r['label_p99']:6.0f} | {r['solve_p50']:6.0f} / {r['solve_p99']:6.0f}"

@@ -116,6 +116,7 @@ def default_processor_factory(subjects: Sequence[Subject]) -> Processor:
     _warm_up(proc, [s.skeleton for s in subjects])
     for s in subjects:  # start the real stream from nothing
         proc.replace_subject(s.name, s.skeleton)  # type: ignore[attr-defined]
+    proc.follow_rate()  # type: ignore[attr-defined]  # the stream's rate, measured from its own frames
     return proc
 
 

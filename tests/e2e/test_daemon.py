@@ -427,3 +427,24 @@ def test_busy_poll_streams_and_stops() -> None:
     assert code == 0, out
     assert got == sorted(got) and len(set(got)) == len(got)
     assert "busy polling between frames" in out
+
+
+def test_the_labeler_follows_the_stream_rate() -> None:
+    """A UDP source says nothing of its rate: the daemon measures it from the frames' capture times
+    and converts the labeler's gates and times with it (120 Hz here, not the 240 Hz default)."""
+    src_port = free_port(socket.SOCK_DGRAM)
+    d = DaemonProcess("--source", f"udp://127.0.0.1:{src_port}", "--log-level", "info")
+    em = None
+    try:
+        d.wait_listening()
+        em = emitter(src_port, rate=120, seed=5)
+        got = asyncio.run(frames_from(d.url, 60))
+        assert len(got) == 60
+    finally:
+        if em is not None:
+            stop(em)
+        code, out = d.stop()
+    assert code == 0, out
+    rates = [float(line.split("stream rate ", 1)[1].split(" Hz", 1)[0]) for line in out.splitlines()
+             if "stream rate " in line]
+    assert rates and rates[-1] == pytest.approx(120.0, rel=0.01), out

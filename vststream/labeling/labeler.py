@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -401,6 +401,10 @@ class Labeler:
             group_members=np.concatenate([gm for _, gm in groups] + [np.zeros(0, dtype=np.int64)]).astype(np.int64),
             dof_segment=np.repeat(np.arange(skel.n_segments), skel.dof_count).astype(np.int64),
         )
+
+    def set_rate(self, rate_hz: float) -> None:
+        """Convert times with this capture rate (Hz) from the next frame on."""
+        self.config = replace(self.config, rate_hz=float(rate_hz))
 
     def replace_subject(self, name: str, skel: Skeleton) -> None:
         """Swap a subject's model (calibration); it boots again on the new model."""

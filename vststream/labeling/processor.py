@@ -5,6 +5,9 @@ This is what the daemon (and ``vststream process``) calls once per capture frame
     proc = FrameProcessor([("Demo", skel), ("Other", skel2)], rate_hz=240)
     pose_frame = proc.process(marker_frame)
 
+With ``rate_hz=None`` (the daemon) the labeler's rate follows the stream's, measured from the frames'
+capture times (``rate.py``), starting from ``LabelerConfig.rate_hz``.
+
 It runs the labeler (``labeler.py``: prediction, two gated assignment rounds around the fit,
 loss detection, re-acquisition, re-initialisation, boot) with the project's solver
 (``vststream.solving.Solver``)
@@ -29,6 +32,7 @@ from vststream.kinematics.tree import Skeleton
 from vststream.labeling.boot import SolverLike
 from vststream.labeling.kernels import nb_pose_markers
 from vststream.labeling.labeler import Labeler, LabelerConfig, LabelResult
+from vststream.labeling.rate import RateEstimator
 from vststream.solving import Solver
 
 FloatArray = npt.NDArray[np.float64]
@@ -78,6 +82,8 @@ class FrameProcessor:
             from dataclasses import replace
 
             cfg = replace(cfg, rate_hz=float(rate_hz))
+        #: None when the rate is given; else it follows the stream's (rate.py)
+        self._rate: RateEstimator | None = None if rate_hz is not None and rate_hz > 0 else RateEstimator(cfg.rate_hz)
         self._factory = solver_factory or default_solver_factory
         self._labeler = Labeler(subs, self._factory, cfg)
         self._skeletons: list[tuple[str, Skeleton]] = subs
@@ -92,6 +98,16 @@ class FrameProcessor:
     @property
     def skeletons(self) -> list[tuple[str, Skeleton]]:
         return list(self._skeletons)
+
+    def follow_rate(self) -> None:
+        """From the next frame on, measure the stream's rate afresh (after a warm-up on other frames),
+        starting from the rate in use."""
+        self._rate = RateEstimator(self._labeler.config.rate_hz)
+
+    @property
+    def rate_hz(self) -> float:
+        """The rate (Hz) the labeler converts its times with: given, or the stream's as measured."""
+        return float(self._labeler.config.rate_hz)
 
     @property
     def stats(self) -> dict[str, int]:
@@ -134,6 +150,11 @@ class FrameProcessor:
             if not finite.all():
                 pts = np.where(finite[:, None], pts, 1e12)  # never labeled (absurd), dropped below
             forced = self._forced(frame, pts.shape[0])
+            if self._rate is not None:
+                new_rate = self._rate.observe(int(frame.frame), int(frame.t_capture_us))
+                if new_rate is not None:
+                    log.info("stream rate %.1f Hz: the labeler's gates and times follow it", new_rate)
+                    self._labeler.set_rate(new_rate)
             res = self._labeler.step(pts, frame=int(frame.frame), forced=forced)
             subjects = tuple(self._subject_pose(i, res, pts) for i in range(len(self._skeletons)))
             self._last_labels = [r.labels for r in res.subjects]

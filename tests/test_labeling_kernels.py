@@ -332,16 +332,18 @@ def test_mirror_kernel_equals_numpy() -> None:
 
 
 def test_segment_search_kernel_matches_the_python_enumeration() -> None:
-    """``search_segment``'s compiled enumeration gives the Python reference's answer on random
-    segments of 2-4 markers, turned about their joint centre, with noise, ghosts on the shells and
-    mirrored copies (what makes the ambiguity and handedness tests bite)."""
+    """``search_segment``'s compiled search gives the Python reference's answer on random segments
+    of 1-4 markers, turned about their joint centre, with noise, ghosts on the shells (up to 14:
+    more candidates than a marker keeps, and repeated points whose distances tie) and mirrored
+    copies (what makes the ambiguity and handedness tests bite)."""
     from vststream.geometry.rotations import helical_to_matrix
     from vststream.labeling.reacquire import search_segment
 
     rng = np.random.default_rng(11)
     answered = 0
-    for trial in range(300):
-        k = int(rng.integers(2, 5))
+    many = False
+    for trial in range(600):
+        k = int(rng.integers(1, 5))
         centre = rng.uniform(-500.0, 500.0, 3)
         model = centre + rng.normal(0.0, 80.0, (k, 3))
         turn = helical_to_matrix(rng.normal(0.0, 0.4, 3))
@@ -350,19 +352,26 @@ def test_segment_search_kernel_matches_the_python_enumeration() -> None:
         if trial % 3 == 0:  # a mirror image of the segment about a plane through the centre
             extra.append(centre + (true - centre) * np.array([1.0, 1.0, -1.0]))
         r = np.linalg.norm(model - centre, axis=1)
-        dirs = rng.normal(size=(int(rng.integers(0, 6)), 3))
+        dirs = rng.normal(size=(int(rng.integers(0, 6 if trial % 2 else 15)), 3))
         dirs /= np.maximum(np.linalg.norm(dirs, axis=1, keepdims=True), 1e-9)
-        extra.append(centre + dirs * rng.choice(r, dirs.shape[0])[:, None])  # ghosts on the shells
+        ghosts = centre + dirs * rng.choice(r, dirs.shape[0])[:, None]  # ghosts on the shells
+        extra.append(ghosts)
+        if trial % 5 == 0 and ghosts.shape[0]:
+            extra.append(ghosts[: 3])  # the same points twice: candidates at equal distances
         pts = np.vstack(extra)
         pts = pts[rng.permutation(pts.shape[0])]
         avail = rng.uniform(size=pts.shape[0]) > 0.1
-        a = search_segment(centre, model, pts, avail, tol_mm=12.0, backend="numba")
-        b = search_segment(centre, model, pts, avail, tol_mm=12.0, backend="numpy")
+        single = 60.0 if trial % 4 else float("inf")
+        a = search_segment(centre, model, pts, avail, tol_mm=12.0, single_max_mm=single, backend="numba")
+        b = search_segment(centre, model, pts, avail, tol_mm=12.0, single_max_mm=single, backend="numpy")
         assert (a is None) == (b is None), trial
         if a is not None and b is not None:
             np.testing.assert_array_equal(a, b)
             answered += 1
-    assert answered > 100  # most trials find the segment (the comparison is not vacuous)
+            many = many or any(int(((np.abs(np.linalg.norm(pts - centre, axis=1) - rj) < 12.0) & avail).sum()) > 6
+                               for rj in r)
+    assert answered > 200  # most trials find the segment (the comparison is not vacuous)
+    assert many  # and some had more candidates than a marker keeps
 
 
 def test_rigid_check_numba_equals_numpy(skel: Skeleton) -> None:

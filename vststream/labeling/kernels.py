@@ -24,7 +24,8 @@ For ``labeler.py`` (one compiled call instead of 5–20 small numpy calls each):
   ``group_members``: group g's markers are ``group_members[group_start[g] : group_start[g + 1]]``).
 - ``nb_chain_groups``: the per-group tests of ``Labeler._search_lost_chains``.
 - ``nb_mirrored`` / ``nb_shell``: ``reacquire.mirrored`` and the shell test of
-  ``reacquire.search_segment``.
+  ``reacquire.search_segment``; ``nb_search_segment`` the whole search (its ``backend="numpy"``
+  is the reference).
 - ``nb_pairwise_sum``: numpy's pairwise summation order, so means equal numpy's bit for bit.
 
 Inputs are float64 / int64 / bool C-contiguous arrays; in-place outputs are arrays the caller owns.
@@ -858,3 +859,94 @@ def nb_segment_combos(
         out_combo[f, :] = combo
         f += 1
     return out_n[:f], out_cost[:f], out_combo[:f]
+
+
+@njit
+def nb_search_segment(
+    centre: FloatArray, model: FloatArray, points: FloatArray, available: BoolArray, tol_mm: float, cos_min: float,
+    single_max_mm: float, max_candidates: int, max_combinations: int, distinct_ratio: float, chiral_min: float,
+) -> IntArray:  # pragma: no cover - compiled
+    """``reacquire.search_segment`` in one compiled call: (K,) point index per model marker (−1
+    none), or an empty array where it returns None. The same steps in the same order: the shell
+    test (``nb_shell``), at most ``max_candidates`` candidates per marker (nearest to the prediction
+    first, ties in index order), a one-marker segment's single candidate within ``single_max_mm``,
+    the bound on labelings, the enumeration (``nb_segment_combos``), and of the labelings with the
+    most markers the one nearest the prediction unless the second is within ``distinct_ratio``."""
+    k = model.shape[0]
+    empty = np.empty(0, dtype=np.int64)
+    if k == 0:
+        return empty
+    idx, shell, any_shell = nb_shell(centre, model, points, available, tol_mm, cos_min)
+    if not any_shell:
+        return empty
+    n = idx.shape[0]
+    pts = np.empty((n, 3))
+    rel_p = np.empty((n, 3))
+    for i in range(n):
+        for c in range(3):
+            pts[i, c] = points[idx[i], c]
+            rel_p[i, c] = pts[i, c] - centre[c]
+    rel_m = np.empty((k, 3))
+    for j in range(k):
+        for c in range(3):
+            rel_m[j, c] = model[j, c] - centre[c]
+    table = np.full((k, max_candidates + 1), -1, dtype=np.int64)
+    n_cands = np.empty(k, dtype=np.int64)
+    for j in range(k):
+        cj = np.flatnonzero(shell[j])
+        if cj.shape[0] > max_candidates:
+            d = np.empty(cj.shape[0])
+            for a in range(cj.shape[0]):
+                dx = pts[cj[a], 0] - model[j, 0]
+                dy = pts[cj[a], 1] - model[j, 1]
+                dz = pts[cj[a], 2] - model[j, 2]
+                d[a] = np.sqrt(dx * dx + dy * dy + dz * dz)
+            cj = cj[np.argsort(d, kind="mergesort")[:max_candidates]]
+        for a in range(cj.shape[0]):
+            table[j, a] = cj[a]
+        n_cands[j] = cj.shape[0] + 1  # and "none"
+    if k == 1:
+        if n_cands[0] != 2:
+            return empty
+        p = table[0, 0]
+        dx = pts[p, 0] - model[0, 0]
+        dy = pts[p, 1] - model[0, 1]
+        dz = pts[p, 2] - model[0, 2]
+        if np.sqrt(dx * dx + dy * dy + dz * dz) > single_max_mm:
+            return empty
+        out1 = np.empty(1, dtype=np.int64)
+        out1[0] = idx[p]
+        return out1
+    total = 1
+    for j in range(k):
+        total *= n_cands[j]
+        if total > max_combinations:
+            return empty
+    dm = np.empty((k, k))
+    for a in range(k):
+        for b in range(k):
+            dx = model[a, 0] - model[b, 0]
+            dy = model[a, 1] - model[b, 1]
+            dz = model[a, 2] - model[b, 2]
+            dm[a, b] = np.sqrt(dx * dx + dy * dy + dz * dz)
+    n_sel, costs, combos = nb_segment_combos(table, n_cands, pts, model, rel_m, rel_p, dm, tol_mm, chiral_min)
+    if n_sel.shape[0] == 0:
+        return empty
+    top = n_sel.max()
+    b1 = -1
+    b2 = -1
+    for f in range(n_sel.shape[0]):  # the two nearest with the most markers, ties in order (a stable sort)
+        if n_sel[f] != top:
+            continue
+        if b1 < 0 or costs[f] < costs[b1]:
+            b2 = b1
+            b1 = f
+        elif b2 < 0 or costs[f] < costs[b2]:
+            b2 = f
+    if b2 >= 0 and costs[b1] > distinct_ratio * costs[b2]:
+        return empty  # two labelings fit the segment's shape equally well: ambiguous
+    out = np.empty(k, dtype=np.int64)
+    for j in range(k):
+        c = combos[b1, j]
+        out[j] = idx[c] if c >= 0 else -1
+    return out

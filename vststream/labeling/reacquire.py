@@ -22,7 +22,7 @@ import numpy as np
 import numpy.typing as npt
 
 from vststream.kinematics.tree import JointType, Skeleton
-from vststream.labeling.kernels import nb_segment_combos, nb_shell
+from vststream.labeling.kernels import nb_search_segment
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -53,43 +53,39 @@ def search_segment(
     model: the markers' predicted positions (their distances to ``centre`` are the radii).
     single_max_mm: a one-marker segment's only shell candidate must also lie this close to its
     prediction (a shell alone is a weak test). Returns None when nothing consistent (and
-    unambiguous) is found. backend: "numba" tests the shells and enumerates the labelings in
-    compiled kernels (``kernels.nb_shell``, ``nb_segment_combos``: the same order and tests),
-    "numpy" in Python (the reference).
+    unambiguous) is found. backend: "numba" runs the whole search in one compiled call
+    (``kernels.nb_search_segment``: the same steps, order and tests), "numpy" in Python (the
+    reference).
     """
     k = model.shape[0]
     if k == 0:
         return None
     if backend == "numba":
-        idx, shell, any_shell = nb_shell(
+        out = nb_search_segment(
             np.ascontiguousarray(centre, dtype=np.float64), np.ascontiguousarray(model, dtype=np.float64),
             np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(available, dtype=np.bool_),
-            float(tol_mm), float(np.cos(max_angle_rad)))
-        if not any_shell:
-            return None
-        pts = points[idx]
-        rel_m = model - centre
-        rel_p = pts - centre
-    else:
-        idx = np.flatnonzero(available)
-        if idx.size == 0:
-            return None
-        pts = points[idx]
-        rel_m = model - centre
-        r_m = np.linalg.norm(rel_m, axis=1)
-        rel_p = pts - centre
-        r_p = np.linalg.norm(rel_p, axis=1)
-        shell = np.abs(r_p[None, :] - r_m[:, None]) < tol_mm  # (K, N)
-        cosang = (rel_m @ rel_p.T) / np.maximum(r_m[:, None] * r_p[None, :], 1e-9)
-        shell &= (cosang > np.cos(max_angle_rad)) | (r_m[:, None] <= 1e-6)
-        if not shell.any():
-            return None
+            float(tol_mm), float(np.cos(max_angle_rad)), float(single_max_mm), MAX_CANDIDATES, MAX_COMBINATIONS,
+            DISTINCT_RATIO, CHIRAL_MIN)
+        return out if out.shape[0] else None
+    idx = np.flatnonzero(available)
+    if idx.size == 0:
+        return None
+    pts = points[idx]
+    rel_m = model - centre
+    r_m = np.linalg.norm(rel_m, axis=1)
+    rel_p = pts - centre
+    r_p = np.linalg.norm(rel_p, axis=1)
+    shell = np.abs(r_p[None, :] - r_m[:, None]) < tol_mm  # (K, N)
+    cosang = (rel_m @ rel_p.T) / np.maximum(r_m[:, None] * r_p[None, :], 1e-9)
+    shell &= (cosang > np.cos(max_angle_rad)) | (r_m[:, None] <= 1e-6)
+    if not shell.any():
+        return None
     cands: list[list[int]] = []
     for j in range(k):
         c = np.flatnonzero(shell[j])
         if c.size > MAX_CANDIDATES:
             d = np.linalg.norm(pts[c] - model[j], axis=1)
-            c = c[np.argsort(d)[:MAX_CANDIDATES]]
+            c = c[np.argsort(d, kind="stable")[:MAX_CANDIDATES]]
         cands.append([int(x) for x in c] + [-1])
     if k == 1:
         real = cands[0][:-1]
@@ -103,17 +99,7 @@ def search_segment(
         return None
     dm = np.linalg.norm(model[:, None, :] - model[None, :, :], axis=2)
     found: list[tuple[int, float, tuple[int, ...]]] = []
-    if backend == "numba":
-        width = max(len(cl) for cl in cands)
-        table = np.full((k, width), -1, dtype=np.int64)
-        for j, cl in enumerate(cands):
-            table[j, : len(cl)] = cl
-        n_sel, costs, combos = nb_segment_combos(
-            table, np.array([len(cl) for cl in cands], dtype=np.int64), np.ascontiguousarray(pts),
-            np.ascontiguousarray(model, dtype=np.float64), np.ascontiguousarray(rel_m), np.ascontiguousarray(rel_p),
-            np.ascontiguousarray(dm), float(tol_mm), CHIRAL_MIN)
-        found = [(int(n_sel[i]), float(costs[i]), tuple(int(x) for x in combos[i])) for i in range(n_sel.shape[0])]
-    for combo in (itertools.product(*cands) if backend != "numba" else ()):
+    for combo in itertools.product(*cands):
         sel = [j for j in range(k) if combo[j] >= 0]
         used = [combo[j] for j in sel]
         if len(used) < 2 or len(set(used)) != len(used):

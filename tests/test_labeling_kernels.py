@@ -520,3 +520,36 @@ def test_chain_group_tests_numba_equals_numpy(skel: Skeleton) -> None:
         np.testing.assert_array_equal(n2, n_lab)
         passed += len(want)
     assert passed > 0
+
+
+@pytest.mark.parametrize(("preset_name", "seed"), [("stress-two", 1), ("realistic", 1)])
+def test_lost_segment_search_kernel_equals_the_reference(preset_name: str, seed: int) -> None:
+    """``Labeler._search_lost_segments`` (one compiled call) labels a stream exactly as its Python
+    reference ``_search_lost_segments_numpy``: frame by frame, with the same counters. Two
+    subjects close together rob lone labels and relabel audited groups; the realistic walk
+    relabels audits too."""
+    from vststream.kinematics import compile as compile_model
+    from vststream.labeling.labeler import Labeler
+    from vststream.labeling.processor import FrameProcessor
+    from vststream.sim import Simulator, preset
+    from vststream.template import load_demo
+
+    skel = compile_model(load_demo())
+    sim = Simulator(skel, preset(preset_name, frames=1200, seed=seed))
+    frames = [sim.frame(i) for i in range(1200)]
+    subjects = [(n, skel) for n in frames[0].subject_names]
+    fast = FrameProcessor(subjects, rate_hz=240.0)
+    ref = FrameProcessor(subjects, rate_hz=240.0)
+    ref._labeler._search_lost_segments = (  # type: ignore[method-assign]
+        lambda *a: Labeler._search_lost_segments_numpy(ref._labeler, *a))
+    for i, f in enumerate(frames):
+        mf = f.to_marker_frame()
+        fast.process(mf)
+        ref.process(mf)
+        for a_lab, b_lab in zip(fast.last_labels, ref.last_labels, strict=True):
+            np.testing.assert_array_equal(a_lab, b_lab, err_msg=f"frame {i}")
+    assert fast.stats == ref.stats
+    assert fast.stats["segment_searches_found"] > 10  # the searches ran and found groups
+    assert fast.stats["audit_relabels"] >= 1
+    if preset_name == "stress-two":
+        assert fast.stats["lone_labels_taken"] >= 1

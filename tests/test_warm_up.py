@@ -45,7 +45,7 @@ SCRIPT = textwrap.dedent(
         for k, n in loaded().items():
             if n != after_warm_up[k] and k not in late:
                 late[k] = i
-    print(json.dumps({"dispatchers": len(dispatchers), "used": sum(1 for n in after_warm_up.values() if n),
+    print(json.dumps({"dispatchers": len(dispatchers), "used": sorted(k for k, n in after_warm_up.items() if n),
                       "late": late}))
     """
 )
@@ -61,5 +61,9 @@ def _run(preset_name: str) -> dict[str, object]:
 def test_no_kernel_is_loaded_while_the_first_frames_stream() -> None:
     res = _run("stress-occlusion")
     assert isinstance(res["dispatchers"], int) and res["dispatchers"] > 20  # the scan found the kernels
-    assert isinstance(res["used"], int) and res["used"] > 20  # and the warm-up loaded most of them
+    used = res["used"]
+    assert isinstance(used, list)
+    # the warm-up ran the solver, the assignment and the tracking searches (the scan sees them)
+    assert {"vststream.solving.kernels.nb_fit", "vststream.labeling.assign._assign_dense",
+            "vststream.labeling.kernels.nb_search_lost_segments", "vststream.labeling.kernels.nb_update_state"} <= set(used)
     assert res["late"] == {}, f"kernels first loaded during the stream (name: frame): {res['late']}"

@@ -25,7 +25,8 @@ For ``labeler.py`` (one compiled call instead of 5–20 small numpy calls each):
 - ``nb_chain_groups``: the per-group tests of ``Labeler._search_lost_chains``.
 - ``nb_mirrored`` / ``nb_shell``: ``reacquire.mirrored`` and the shell test of
   ``reacquire.search_segment``; ``nb_search_segment`` the whole search (its ``backend="numpy"``
-  is the reference).
+  is the reference), and ``nb_search_lost_segments`` all of ``Labeler._search_lost_segments``
+  (``Labeler._search_lost_segments_numpy``).
 - ``nb_pairwise_sum``: numpy's pairwise summation order, so means equal numpy's bit for bit.
 
 Inputs are float64 / int64 / bool C-contiguous arrays; in-place outputs are arrays the caller owns.
@@ -950,3 +951,138 @@ def nb_search_segment(
         c = combos[b1, j]
         out[j] = idx[c] if c >= 0 else -1
     return out
+
+
+@njit
+def _joint_centre(s: int, parent: IntArray, pre_t: FloatArray, seg_R: FloatArray, seg_t: FloatArray,
+                  out: FloatArray) -> None:  # pragma: no cover - compiled
+    """World position of segment s's joint centre (its PRE-POSITION in the parent's frame)."""
+    p = parent[s]
+    for i in range(3):
+        if p < 0:
+            out[i] = pre_t[s, i]
+        else:
+            out[i] = seg_t[p, i] + (seg_R[p, i, 0] * pre_t[s, 0] + seg_R[p, i, 1] * pre_t[s, 1]
+                                    + seg_R[p, i, 2] * pre_t[s, 2])
+
+
+@njit
+def nb_search_lost_segments(
+    group_start: IntArray, group_members: IntArray, group_seg: IntArray, parent: IntArray, pre_t: FloatArray,
+    marker_segment: IntArray, seg_R: FloatArray, seg_t: FloatArray, model: FloatArray, points: FloatArray,
+    lab: IntArray, taken: BoolArray, miss: IntArray, pose_doubt: BoolArray,
+    frame_index: int, reacq_after_frames: int, long_lost_frames: int, long_lost_every: int, audit_frames: int,
+    eager: bool, tol_mm: float, cos_min: float, single_max_mm: float, max_candidates: int, max_combinations: int,
+    distinct_ratio: float, chiral_min: float,
+) -> IntArray:  # pragma: no cover - compiled
+    """``Labeler._search_lost_segments`` in one compiled call (``_search_lost_segments_numpy`` is the
+    reference): the groups of ``nb_group_selection``, the mirror test of the checked ones, then
+    for every lost, audited or mirrored group in order a ``nb_search_segment`` about its joint
+    centre among the points not taken (its own and other groups' lone labels competing), its
+    labels replaced when the search explains more. lab, taken, miss and pose_doubt are updated
+    in place. Returns the counts (audit relabels, lone labels taken, groups found)."""
+    counts = np.zeros(3, dtype=np.int64)
+    lost, audit, mirror, n_lab = nb_group_selection(group_start, group_members, miss, lab, frame_index,
+                                                    reacq_after_frames, long_lost_frames, long_lost_every,
+                                                    audit_frames, eager)
+    ng = group_start.shape[0] - 1
+    any_sel = False
+    for g in range(ng):
+        if lost[g] or audit[g] or mirror[g]:
+            any_sel = True
+            break
+    if not any_sel:
+        return counts
+    centre = np.empty(3)
+    flip = np.zeros(ng, dtype=np.bool_)
+    for g in range(ng):
+        if not mirror[g]:
+            continue
+        a, b = group_start[g], group_start[g + 1]
+        _joint_centre(group_seg[g], parent, pre_t, seg_R, seg_t, centre)
+        nl = 0
+        for j in range(a, b):
+            if lab[group_members[j]] >= 0:
+                nl += 1
+        rel_m = np.empty((nl, 3))
+        rel_p = np.empty((nl, 3))
+        r = 0
+        for j in range(a, b):
+            m = group_members[j]
+            if lab[m] >= 0:
+                for c in range(3):
+                    rel_m[r, c] = model[m, c] - centre[c]
+                    rel_p[r, c] = points[lab[m], c] - centre[c]
+                r += 1
+        flip[g] = nb_mirrored(rel_m, rel_p, chiral_min)
+    n_pts = points.shape[0]
+    avail = np.empty(n_pts, dtype=np.bool_)
+    for g in range(ng):
+        if not (lost[g] or audit[g] or flip[g]):
+            continue
+        a, b = group_start[g], group_start[g + 1]
+        size = b - a
+        had = np.empty(size, dtype=np.int64)
+        gm = np.empty((size, 3))
+        for j in range(size):
+            m = group_members[a + j]
+            had[j] = lab[m]
+            for c in range(3):
+                gm[j, c] = model[m, c]
+        for i in range(n_pts):
+            avail[i] = not taken[i]
+        for j in range(size):
+            if had[j] >= 0:
+                avail[had[j]] = True  # this group's current picks compete in the search
+        # points held by the lone label of another group compete too (see the reference)
+        lone = nb_lone_labels(group_start, group_members, lab, g)
+        for i in range(lone.shape[0]):
+            avail[lab[lone[i]]] = True
+        _joint_centre(group_seg[g], parent, pre_t, seg_R, seg_t, centre)
+        found = nb_search_segment(centre, gm, points, avail, tol_mm, cos_min, single_max_mm, max_candidates,
+                                  max_combinations, distinct_ratio, chiral_min)
+        if found.shape[0] == 0:
+            continue
+        n_found = 0
+        for j in range(size):
+            if found[j] >= 0:
+                n_found += 1
+        if flip[g]:
+            if n_found < n_lab[g]:
+                continue  # a mirrored labeling is replaced by a proper one with as many markers
+        elif not lost[g] and n_found <= n_lab[g]:
+            continue  # an audit keeps the current labels unless the search explains more markers
+        robbed = np.zeros(lone.shape[0], dtype=np.bool_)
+        n_robbed = 0
+        for i in range(lone.shape[0]):
+            p = lab[lone[i]]
+            for j in range(size):
+                if found[j] >= 0 and found[j] == p:
+                    robbed[i] = True
+                    n_robbed += 1
+                    break
+        if n_robbed and n_found < min(3, size):
+            continue  # only a rigid labeling of the whole group or of three markers outranks a lone label
+        if not lost[g]:
+            for j in range(size):
+                if had[j] >= 0 and found[j] != had[j]:
+                    counts[0] += 1
+                    break
+        if n_robbed:
+            for i in range(lone.shape[0]):
+                if robbed[i]:
+                    m = lone[i]
+                    lab[m] = -1
+                    if miss[m] < reacq_after_frames:
+                        miss[m] = reacq_after_frames
+                    pose_doubt[marker_segment[m]] = True
+            counts[1] += n_robbed
+        for j in range(size):
+            if had[j] >= 0:
+                taken[had[j]] = False
+        for j in range(size):
+            lab[group_members[a + j]] = found[j]
+            if found[j] >= 0:
+                taken[found[j]] = True
+        counts[2] += 1
+    return counts

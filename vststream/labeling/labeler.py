@@ -71,13 +71,23 @@ from vststream.labeling.kernels import (
     nb_rigid_check,
     nb_rigid_consistency,
     nb_round2_sigma,
+    nb_search_lost_segments,
     nb_swap_due,
     nb_tight_sigma,
     nb_update_state,
     nb_valid_points,
 )
 from vststream.labeling.predict import Predictor, prediction_sigma
-from vststream.labeling.reacquire import CHIRAL_MIN, cluster_match, rigid_groups, search_segment
+from vststream.labeling.reacquire import (
+    CHIRAL_MIN,
+    DISTINCT_RATIO,
+    MAX_CANDIDATES,
+    MAX_COMBINATIONS,
+    SEARCH_MAX_ANGLE_RAD,
+    cluster_match,
+    rigid_groups,
+    search_segment,
+)
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -85,6 +95,8 @@ BoolArray = npt.NDArray[np.bool_]
 
 #: Points with a coordinate beyond this (mm) are never labeled (absurd input).
 MAX_ABS_MM = 1.0e6
+#: the search's angle bound as the kernel takes it
+_SEARCH_COS_MIN = float(np.cos(SEARCH_MAX_ANGLE_RAD))
 #: Subject states.
 BOOTING = 0
 TRACKING = 1
@@ -222,6 +234,7 @@ class _Track:
     dof_segment: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (D,) owning segment
     group_start: IntArray = field(default_factory=lambda: np.zeros(1, dtype=np.int64))  # (G+1,) into group_members
     group_members: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # markers of every group
+    group_seg: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (G,) each group's segment
     rms_ema: float = 0.0  # running fit RMS of the subject (mm)
     free_children: list[tuple[int, IntArray]] = field(default_factory=list)  # Free non-root segments, >= 3 markers
     free_rel0_R: list[FloatArray] = field(default_factory=list)  # their neutral child-to-parent rotations
@@ -399,6 +412,7 @@ class Labeler:
             swap_b=np.array([b for _, b, _ in pairs], dtype=np.int64),
             group_start=np.cumsum([0] + [gm.size for _, gm in groups]).astype(np.int64),
             group_members=np.concatenate([gm for _, gm in groups] + [np.zeros(0, dtype=np.int64)]).astype(np.int64),
+            group_seg=np.array([sg for sg, _ in groups], dtype=np.int64),
             dof_segment=np.repeat(np.arange(skel.n_segments), skel.dof_count).astype(np.int64),
         )
 
@@ -794,7 +808,29 @@ class Labeler:
     def _search_lost_segments(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray, taken: BoolArray) -> None:
         """Search lost groups (every frame) and audit partly labeled ones (every ``audit_frames``,
         staggered): a rigid labeling of a group with more markers than it has now replaces its labels
-        (a wrist labeled one marker off, a heel on the ankle's point)."""
+        (a wrist labeled one marker off, a heel on the ankle's point). One compiled call
+        (``kernels.nb_search_lost_segments``); ``_search_lost_segments_numpy`` is the reference."""
+        if not t.groups:
+            return
+        cfg = self.config
+        skel = t.skel
+        counts = nb_search_lost_segments(
+            t.group_start, t.group_members, t.group_seg, skel.parent, skel.pre_t, skel.marker_segment,
+            np.ascontiguousarray(fit.seg2world_R, dtype=np.float64), np.ascontiguousarray(fit.seg2world_t, dtype=np.float64),
+            np.ascontiguousarray(fit.model_markers, dtype=np.float64), points, lab, taken, t.miss, t.pose_doubt,
+            self._frame_index, cfg.reacq_after_frames, cfg.long_lost_frames, cfg.long_lost_every, cfg.audit_frames,
+            self._frame_index < t.eager_until, cfg.rigid_tol_mm, _SEARCH_COS_MIN, cfg.single_search_mm,
+            MAX_CANDIDATES, MAX_COMBINATIONS, DISTINCT_RATIO, CHIRAL_MIN)
+        if counts[0]:
+            self.stats["audit_relabels"] += int(counts[0])
+        if counts[1]:
+            self.stats["lone_labels_taken"] += int(counts[1])
+        if counts[2]:
+            self.stats["segment_searches_found"] += int(counts[2])
+
+    def _search_lost_segments_numpy(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray,
+                                    taken: BoolArray) -> None:
+        """The reference of ``_search_lost_segments``, in Python and numpy (tests compare them)."""
         cfg = self.config
         skel = t.skel
         if not t.groups:

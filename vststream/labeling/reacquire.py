@@ -35,6 +35,8 @@ MAX_COMBINATIONS = 2000
 DISTINCT_RATIO = 0.6
 #: Bound on shell candidates kept per marker (nearest to the prediction first).
 MAX_CANDIDATES = 6
+#: Widest angle (rad) about the joint centre between a marker's predicted direction and a candidate's.
+SEARCH_MAX_ANGLE_RAD = 1.6
 
 
 def search_segment(
@@ -44,7 +46,7 @@ def search_segment(
     available: BoolArray,
     *,
     tol_mm: float,
-    max_angle_rad: float = 1.6,
+    max_angle_rad: float = SEARCH_MAX_ANGLE_RAD,
     single_max_mm: float = float("inf"),
     backend: str = "numba",
 ) -> IntArray | None:

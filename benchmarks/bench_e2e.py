@@ -15,6 +15,11 @@ start and end), ``stall`` (1000 Hz, 9 readers + 1 client that stops reading afte
 One emitter run per scenario: ``--warmup-seconds`` of frames (the labeler boots on the subject),
 then the measured window; every figure covers the window's frame numbers only. (Restarting the
 emitter for the window made the subject jump, and the ~100 ms re-boot fell inside the window.)
+The emitter makes every frame before it sends the first (``emit.py --pregenerate``), so its
+pacing is a steady clock as a camera system's is: making each frame just before sending it
+(``--emitter-lazy``, how this benchmark ran before 2026-12-15) left it 3 ms behind its schedule
+at p99 at 1 kHz (up to 14 ms), and the bunched frames it then sent counted against the daemon.
+``emitter_send_late_ms_p50_p99_max`` reports the emitter's own lateness.
 
 Figures per scenario: frames sent by the emitter, received and published by the daemon (the rest
 were dropped by the latest-wins stage in front of label+solve, counted in /metrics), delivered to
@@ -348,10 +353,12 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
         line = clients.stdout.readline()
         assert line.startswith("READY"), line
         time.sleep(0.5)
+        emit_err = tempfile.TemporaryFile(mode="w+")  # noqa: SIM115  # its send lateness, read at the end
         emit = subprocess.Popen(
             [sys.executable, str(EMIT), "--transport", "udp", "--to", f"127.0.0.1:{src_port}", "--scenario", "walk",
-             "--ghosts", "3", "--rate", str(rate), "--frames", str(warm + n_frames), "--seed", "1"],
-            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=_pinned(args, daemon=False),
+             "--ghosts", "3", "--rate", str(rate), "--frames", str(warm + n_frames), "--seed", "1",
+             *([] if args.emitter_lazy else ["--pregenerate"])],
+            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=emit_err, preexec_fn=_pinned(args, daemon=False),
         )
         # the window starts when the daemon has received the warm-up frames
         m0 = _metrics(ws_port)
@@ -367,6 +374,9 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
             rss_mid.append(_rss_mb(daemon.pid))
         wall = time.monotonic() - t0
         assert emit.returncode == 0, f"emitter exited with {emit.returncode}"
+        emit_err.seek(0)
+        emit_late = [float(x) for line in emit_err for x in line.split()[4::2] if line.startswith("send lateness")]
+        emit_err.close()
         time.sleep(1.0)
         cpu1, rss1 = _cpu_s(daemon.pid), _rss_mb(daemon.pid)
         m1 = _metrics(ws_port)
@@ -429,6 +439,7 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
     out: dict[str, object] = {
         "scenario": name, "rate_hz": rate, "clients": n_clients, "busy_poll": bool(args.busy_poll),
         "pin_daemon": args.pin_daemon,
+        "emitter_pregenerated": not args.emitter_lazy,
         "seconds": round(wall, 1),
         "load_avg_1m": round(os.getloadavg()[0], 2),
         "emitted": n_frames, "received_by_daemon": int(sent_in), "published": int(published),
@@ -446,6 +457,9 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
         # its first send): shows how far the daemon fell behind the emitter, including the time a
         # datagram waited in the socket buffer, which latency_us (from the receive stamp) cannot see
         "behind_emitter_ms_p50_p99_max": _pcts(capl - capl.min(), (50, 99, 100)) if capl.size else [],
+        # the emitter's own send time behind its schedule (warm-up included): late frames arrive
+        # bunched, and the daemon works them off one after another
+        "emitter_send_late_ms_p50_p99_max": emit_late,
         "stage_ms_p50_p99": {
             k: _pcts(np.array(v) / 1000.0, (50, 99)) for k, v in stage_vals.items()
         },
@@ -492,6 +506,9 @@ def main() -> int:
     ap.add_argument("--warmup-seconds", type=float, default=2.0,
                     help="frames emitted before the measured window (boot and warm-up), same emitter run")
     ap.add_argument("--processing", choices=["thread", "process", "inline"], default="thread")
+    ap.add_argument("--emitter-lazy", action="store_true",
+                    help="the emitter makes each frame just before sending it (before 2026-12-15: its own "
+                         "lateness, p99 ~3 ms at 1 kHz here, bunches frames); default: all made first")
     ap.add_argument("--pin-daemon", type=int, default=None, metavar="CPU",
                     help="run the daemon alone on this CPU, the emitter and clients on the others (Linux)")
     ap.add_argument("--busy-poll", action="store_true",

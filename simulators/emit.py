@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import fcntl
+import gc
 import json
 import os
 import pty
@@ -33,8 +34,8 @@ import sys
 import termios
 import time
 import tty
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -387,20 +388,46 @@ def stream(
     rate_hz: float,
     fast: bool,
     truth_path: str | None = None,
+    late_ms: list[float] | None = None,
+    pregenerate: bool = False,
+    restamp: bool = False,
 ) -> int:
     """Send ``n_frames`` (0 = until interrupted) paced at ``rate_hz`` unless ``fast``; returns frames sent.
 
     ``truth_path`` gets one JSON line per frame sent: the frame's ``truth_line`` (the simulator's
-    ``truth_json``) or, for other sources, frame, capture time, points and ``truth``."""
+    ``truth_json``) or, for other sources, frame, capture time, points and ``truth``. ``late_ms``
+    (paced) gets each frame's send time behind its schedule, in ms: late frames reach the receiver
+    bunched together, which a receiver then works off one after the other.
+
+    ``pregenerate`` (with ``n_frames`` > 0): every frame is made before the first is sent, and the
+    garbage collector rests while sending, so the pacing is a steady clock (as a camera system's)
+    rather than one that waits for the simulation; ``restamp`` then moves the capture times so
+    that frame 0 is captured when it is sent (the command line does so unless ``--start-us`` or
+    ``--truth`` fixes them)."""
     truth = open(truth_path, "wb") if truth_path else None  # noqa: SIM115
     sent = 0
+    frames: Iterable[EmitFrame] = frames_to_send(source, n_frames)
+    gc_was = gc.isenabled()
+    shift = 0
+    if pregenerate and n_frames > 0:
+        made = list(frames)
+        frames = made
+        gc.collect()
+        gc.disable()
+        if restamp and made:  # taken just before the first send; applied as each frame goes
+            shift = now_us() - made[0].t_capture_us
     t0 = time.monotonic()
     try:
-        for f in frames_to_send(source, n_frames):
+        for f in frames:
             if not fast:
-                delay = t0 + sent / rate_hz - time.monotonic()
+                due = t0 + sent / rate_hz
+                delay = due - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
+                if late_ms is not None:
+                    late_ms.append(max(time.monotonic() - due, 0.0) * 1000.0)
+            if shift:
+                f = replace(f, t_capture_us=f.t_capture_us + shift)
             sender.send(f)
             if truth is not None:
                 if f.truth_line is not None:
@@ -415,6 +442,8 @@ def stream(
                     truth.write(json.dumps(_jsonable(row)).encode() + b"\n")
             sent += 1
     finally:
+        if gc_was:
+            gc.enable()
         if truth is not None:
             truth.close()
     return sent
@@ -491,6 +520,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="default 1 or the preset's")
     p.add_argument("--truth", metavar="truth.jsonl", default=None)
     p.add_argument("--start-us", type=int, default=None, help="capture time of frame 0 (default: now)")
+    p.add_argument("--pregenerate", action="store_true",
+                   help="make every frame (--frames) before sending the first: steady pacing, as a camera's")
     p.add_argument(
         "--linger", type=float, default=5.0, help="pty modes: seconds to keep the pty open at the end"
     )
@@ -535,9 +566,11 @@ def run(args: argparse.Namespace, source: FrameSource | None = None) -> int:
             source = sim_frames(args, start_us)
     n_frames = frame_count(args)
     sender = make_sender(args, start_us)
+    late: list[float] = []
     try:
         sent = stream(
-            sender, source, n_frames=n_frames, rate_hz=rate_hz, fast=args.fast, truth_path=args.truth
+            sender, source, n_frames=n_frames, rate_hz=rate_hz, fast=args.fast, truth_path=args.truth, late_ms=late,
+            pregenerate=args.pregenerate, restamp=args.start_us is None and not args.truth,
         )
         linger = getattr(sender, "linger", None)
         if linger is not None:
@@ -547,6 +580,10 @@ def run(args: argparse.Namespace, source: FrameSource | None = None) -> int:
     finally:
         sender.close()
     print(f"sent {sent} frames", file=sys.stderr, flush=True)
+    if late:
+        v = sorted(late)
+        p50, p99 = v[len(v) // 2], v[min(len(v) - 1, int(0.99 * len(v)))]
+        print(f"send lateness ms p50 {p50:.3f} p99 {p99:.3f} max {v[-1]:.3f}", file=sys.stderr, flush=True)
     return 0
 
 

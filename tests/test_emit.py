@@ -291,3 +291,41 @@ def test_emitter_sends_what_the_preset_and_options_make_with_truth_json(tmp_path
         assert lines[i] == truth_json(f)  # the simulator's own truth line, byte for byte
     row = json.loads(lines[7])
     assert len(row["subjects"]) == 2 and row["n_ghosts"] == sim.frame(7).n_ghosts
+
+
+def test_pregenerated_frames_are_paced_and_restamped() -> None:
+    """``--pregenerate``: the frames are made first, then sent on the clock with capture times moved
+    so that frame 0 is captured when it is sent, not when making them began (1 500 frames take
+    over 100 ms to make here); the send lateness is reported."""
+    import socket
+    import subprocess
+    import sys
+
+    from tests.test_sources_contract import EMIT
+    from vststream.frames import now_us
+
+    n, rate = 1500, 2000
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(30.0)
+    cmd = [sys.executable, str(EMIT), "--transport", "udp", "--to", f"127.0.0.1:{rx.getsockname()[1]}",
+           "--scenario", "walk", "--rate", str(rate), "--frames", str(n), "--seed", "3", "--pregenerate"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        caps, first_rx = [], 0
+        while len(caps) < n:
+            d = vstm.decode(rx.recv(65536))
+            if not caps:
+                first_rx = now_us()
+            assert isinstance(d, vstm.Decoded)
+            caps.append(d.t_capture_us)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        rx.close()
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0 and "send lateness ms p50" in err
+    c = np.array(caps)
+    np.testing.assert_allclose(np.diff(c), 1e6 / rate, atol=1)  # the schedule kept
+    assert abs(first_rx - int(c[0])) < 50_000, (first_rx - int(c[0])) / 1000  # captured when sent

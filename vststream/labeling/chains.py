@@ -253,12 +253,12 @@ def _swing(skel: Skeleton, s: int, q: FloatArray, seg_R: FloatArray, centre: Flo
     # other): the one nearest the joint's prior mean, never the last bits of the sums (the current
     # angles, entry 0, stay when they are among them)
     tie = np.flatnonzero(err <= err[best] * (1.0 + SWING_TIE) + SWING_TIE_MM2)
-    if tie.size > 1 and tie[0] != 0:
+    if tie[0] == 0:
+        best = 0
+    elif tie.size > 1:
         mean = np.asarray(skel.mean, dtype=np.float64)[k:k + grid.shape[1]]
         dev = np.angle(np.exp(1j * (grid[tie] - mean[None, :])))
         best = int(tie[int(np.argmin(np.sum(dev * dev, axis=1)))])
-    elif tie[0] == 0:
-        best = 0
     if best == 0:
         return q
     out[k:k + grid.shape[1]] = grid[best]

@@ -61,6 +61,12 @@ def assert_sent_by(f: MarkerFrame, seed: int) -> None:
     np.testing.assert_allclose(f.points, can_frames.quantise(make(f.frame).points), atol=1e-9, rtol=0)
 
 
+def sent_by(f: MarkerFrame, seed: int) -> bool:
+    make = emit.synthetic_frames(n_points=N_POINTS, seed=seed, rate_hz=RATE_HZ)
+    want = can_frames.quantise(make(f.frame).points)
+    return f.points.shape == want.shape and bool(np.allclose(f.points, want, atol=1e-9, rtol=0))
+
+
 async def _next(src: CanSource, timeout: float = 10.0) -> MarkerFrame:
     return await asyncio.wait_for(src.__anext__(), timeout)
 
@@ -104,6 +110,13 @@ async def test_slcan_adapter_killed_and_replaced_behind_a_symlink(
                 f = await _next(src)
             assert src.counters.reconnects == 1
             assert src.connected and src.opened_path == os.path.realpath(link)
+            # a frame the old adapter completed just before the loss can still be on its way to the
+            # loop when the new one connects: it must be whole and the old adapter's
+            old_frames = 0
+            while not sent_by(f, seed=2) and old_frames < 5:
+                assert_sent_by(f, seed=1)
+                old_frames += 1
+                f = await _next(src)
             assert_sent_by(f, seed=2)
             numbers = [f.frame]
             for _ in range(20):

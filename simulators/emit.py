@@ -566,7 +566,9 @@ def run(args: argparse.Namespace, source: FrameSource | None = None) -> int:
             source = sim_frames(args, start_us)
     n_frames = frame_count(args)
     sender = make_sender(args, start_us)
-    late: list[float] = []
+    # per-frame lateness for the summary at the end: only for a bounded run (an endless emitter,
+    # the compose simulator, would keep a float a frame for ever)
+    late: list[float] | None = [] if n_frames > 0 else None
     try:
         sent = stream(
             sender, source, n_frames=n_frames, rate_hz=rate_hz, fast=args.fast, truth_path=args.truth, late_ms=late,

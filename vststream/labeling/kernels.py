@@ -1055,9 +1055,9 @@ def nb_search_lost_segments(
         robbed = np.zeros(lone.shape[0], dtype=np.bool_)
         n_robbed = 0
         for i in range(lone.shape[0]):
-            p = lab[lone[i]]
+            p = lab[lone[i]]  # a lone label: a point, never -1
             for j in range(size):
-                if found[j] >= 0 and found[j] == p:
+                if found[j] == p:
                     robbed[i] = True
                     n_robbed += 1
                     break

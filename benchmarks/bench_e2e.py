@@ -8,6 +8,7 @@ in another process on loopback. Prints the figures of issue 5's Targets section.
     python benchmarks/bench_e2e.py --only 1000x10 --profile-daemon /tmp/d.prof   # where the daemon's time goes
     python benchmarks/bench_e2e.py --busy-poll          # the daemon spins between frames (pipeline.busy_poll)
     python benchmarks/bench_e2e.py --pin-daemon 0       # the daemon alone on CPU 0, emitter and clients elsewhere
+    python benchmarks/bench_e2e.py --repeats 3          # each scenario three times, then how many runs met the target
 
 Scenarios: ``240x1`` (240 Hz, 1 client), ``1000x10``, ``240x200``, ``soak`` (120 Hz, 500 clients, RSS at
 start and end), ``stall`` (1000 Hz, 9 readers + 1 client that stops reading after 500 frames).
@@ -27,8 +28,11 @@ the worst client (÷ emitted), the server's receive→publish latency ``latency_
 (p50/p99/p99.9/max over every frame every client got) and every stage of ``latency_us`` (from one
 client), the fan-out per frame (``/metrics`` stage ``fanout``, bucket bounds), how far the daemon
 fell behind the emitter (which also sees datagrams waiting in the socket buffer), publish→client
-latency, GC collections, daemon CPU and RSS. Both processes share this 2-core machine with the
-emitter (and with other sessions): the figures are what this machine gave; quote medians of runs.
+latency, GC collections, daemon CPU and RSS, and ``target``: whether the run met issue 5's target
+for the scenario (the worst client's share and the p99; ``TARGETS``). With ``--repeats N`` a last
+line per scenario says how many of the N runs met it, with the median p99. Both processes share
+this 2-core machine with the emitter (and with other sessions): the figures are what this machine
+gave; quote medians of runs.
 """
 
 from __future__ import annotations
@@ -488,7 +492,46 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
     if stall:
         out["stalled_client_frames"] = len(res["frames"][0])
         out["stalled_clients_aborted"] = int(m1.get("vststream_ws_stalled_total", 0.0))
+    out["target"] = verdict(name, out)
     return out
+
+
+#: Issue 5's targets per scenario: (fraction of emitted frames every client must get, %; receive→publish
+#: p99, ms). The stall scenario's "no change in p99" for the 9 readers is read as the 1000x10 target.
+TARGETS: dict[str, tuple[float, float]] = {
+    "240x1": (100.0, 1.0),
+    "1000x10": (99.9, 2.0),
+    "240x200": (99.9, 5.0),
+    "soak": (99.9, 10.0),
+    "stall": (99.9, 2.0),
+}
+
+
+def verdict(name: str, out: dict[str, object]) -> dict[str, object]:
+    """Whether one run met its scenario's target: delivery to the worst client and the p99. RSS
+    (flat over the soak, bounded in the stall) is printed for reading, not judged here."""
+    pct_min, p99_max = TARGETS[name]
+    pct = float(out["worst_client_pct_of_emitted"])  # type: ignore[arg-type]
+    tot = out["total_ms_p50_p99_p999_max"]
+    p99 = float(tot[1]) if isinstance(tot, list) and len(tot) > 1 else float("inf")
+    met = pct >= pct_min and p99 <= p99_max
+    if name == "stall":
+        met = met and int(out.get("stalled_clients_aborted", 0)) >= 1  # type: ignore[call-overload]
+    return {"worst_client_pct_min": pct_min, "p99_ms_max": p99_max, "met": met}
+
+
+def summary(name: str, runs: list[dict[str, object]]) -> dict[str, object]:
+    """Several runs of one scenario: how many met the target, and the medians (this machine is
+    shared; quote medians, not the best run)."""
+    p99 = [float(r["total_ms_p50_p99_p999_max"][1]) for r in runs]  # type: ignore[index]
+    pct = [float(r["worst_client_pct_of_emitted"]) for r in runs]  # type: ignore[arg-type]
+    met = sum(bool(r["target"]["met"]) for r in runs)  # type: ignore[index]
+    return {
+        "summary": name, "runs": len(runs), "met": met,
+        "p99_ms_median_min_max": [round(float(np.median(p99)), 3), min(p99), max(p99)],
+        "worst_client_pct_median_min": [round(float(np.median(pct)), 3), min(pct)],
+        "busy_poll": runs[0]["busy_poll"], "pin_daemon": runs[0]["pin_daemon"],
+    }
 
 
 def main() -> int:
@@ -502,6 +545,9 @@ def main() -> int:
                     help="client side: the websockets library, or a minimal RFC 6455 reader (cheaper)")
     ap.add_argument("--only", action="append", choices=["240x1", "1000x10", "240x200", "soak", "stall"])
     ap.add_argument("--seconds", type=float, default=10.0, help="measured seconds per scenario")
+    ap.add_argument("--repeats", type=int, default=1,
+                    help="run every scenario this many times (interleaved), then print a summary per scenario: "
+                         "runs that met the target, median p99")
     ap.add_argument("--soak-seconds", type=float, default=20.0, help="soak duration (the target asks for 300)")
     ap.add_argument("--warmup-seconds", type=float, default=2.0,
                     help="frames emitted before the measured window (boot and warm-up), same emitter run")
@@ -536,10 +582,17 @@ def main() -> int:
         "soak": (120, 500, args.soak_seconds, False),
         "stall": (1000, 10, args.seconds, True),
     }
-    for name in args.only or list(plan):
-        rate, n, secs, stall = plan[name]
-        r = run_scenario(name, rate, n, secs, args, stall=stall)
-        print(json.dumps(r), flush=True)
+    names = args.only or list(plan)
+    runs: dict[str, list[dict[str, object]]] = {name: [] for name in names}
+    for _ in range(args.repeats):
+        for name in names:
+            rate, n, secs, stall = plan[name]
+            r = run_scenario(name, rate, n, secs, args, stall=stall)
+            runs[name].append(r)
+            print(json.dumps(r), flush=True)
+    if args.repeats > 1:
+        for name in names:
+            print(json.dumps(summary(name, runs[name])), flush=True)
     return 0
 
 

@@ -65,6 +65,27 @@ def test_random_bytes_behind_a_valid_header_are_judged_by_length(tail: bytes) ->
         assert np.isfinite(out.points).all()
 
 
+@given(st.binary(min_size=0, max_size=16 * 12).filter(lambda b: len(b) % 16 == 0), st.booleans())
+def test_any_point_bytes_decode_as_the_layout_says(tail: bytes, with_ids: bool) -> None:
+    """Every bit pattern, NaN and infinite coordinates and unknown residuals included, reads as the
+    layout in PROTOCOLS.md section 1 (unpacked here with struct, point by point)."""
+    n = len(tail) // 16
+    out = vstm.decode(struct.pack("<4sBBHIQ", b"VSTM", 1, int(with_ids), n, 7, 9) + tail)
+    assert isinstance(out, vstm.Decoded)
+    rows = [struct.unpack_from("<HHfff", tail, 16 * i) for i in range(n)]
+    kept = [r for r in rows if all(np.isfinite(r[2:]))]
+    assert out.invalid_points == n - len(kept)
+    assert out.points.flags.c_contiguous and out.points.dtype == np.float64
+    np.testing.assert_array_equal(out.points, np.array([r[2:] for r in kept], dtype=np.float64).reshape(-1, 3))
+    want_res = np.array([np.nan if r[1] == 0xFFFF else r[1] * 0.01 for r in kept], dtype=np.float64)
+    np.testing.assert_array_equal(out.residuals, want_res)
+    if with_ids:
+        assert out.ids is not None and out.ids.dtype == np.int64
+        np.testing.assert_array_equal(out.ids, [r[0] for r in kept])
+    else:
+        assert out.ids is None
+
+
 def _good(n: int = 3) -> bytes:
     return vstm.encode(np.arange(3 * n, dtype=float).reshape(n, 3), frame=5, t_capture_us=1000)
 

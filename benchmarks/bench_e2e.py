@@ -303,15 +303,22 @@ def _pcts(values: np.ndarray, qs: tuple[float, ...]) -> list[float]:
 
 def _pinned(args: argparse.Namespace, *, daemon: bool) -> Callable[[], None] | None:
     """``--pin-daemon CPU``: the daemon runs on that CPU alone, the emitter and the clients on the
-    others (Linux ``sched_setaffinity``), so the daemon's figures are not the machine's contention."""
-    if args.pin_daemon is None or not hasattr(os, "sched_setaffinity"):
+    others (Linux ``sched_setaffinity``), so the daemon's figures are not the machine's contention.
+    ``--daemon-nice N``: the daemon's scheduling priority (negative: ahead of the clients)."""
+    pin_cpus: set[int] | None = None
+    if args.pin_daemon is not None and hasattr(os, "sched_setaffinity"):
+        cpu = int(args.pin_daemon)
+        others = sorted(os.sched_getaffinity(0) - {cpu}) or [cpu]
+        pin_cpus = {cpu} if daemon else set(others)
+    nice = int(args.daemon_nice) if daemon and args.daemon_nice else 0
+    if pin_cpus is None and not nice:
         return None
-    cpu = int(args.pin_daemon)
-    others = sorted(os.sched_getaffinity(0) - {cpu}) or [cpu]
-    cpus = {cpu} if daemon else set(others)
 
     def pin() -> None:
-        os.sched_setaffinity(0, cpus)
+        if pin_cpus is not None:
+            os.sched_setaffinity(0, pin_cpus)
+        if nice:
+            os.setpriority(os.PRIO_PROCESS, 0, nice)  # a negative value needs CAP_SYS_NICE (root)
 
     return pin
 
@@ -443,6 +450,7 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
     out: dict[str, object] = {
         "scenario": name, "rate_hz": rate, "clients": n_clients, "busy_poll": bool(args.busy_poll),
         "pin_daemon": args.pin_daemon,
+        "daemon_nice": args.daemon_nice,
         "emitter_pregenerated": not args.emitter_lazy,
         "seconds": round(wall, 1),
         "load_avg_1m": round(os.getloadavg()[0], 2),
@@ -530,7 +538,7 @@ def summary(name: str, runs: list[dict[str, object]]) -> dict[str, object]:
         "summary": name, "runs": len(runs), "met": met,
         "p99_ms_median_min_max": [round(float(np.median(p99)), 3), min(p99), max(p99)],
         "worst_client_pct_median_min": [round(float(np.median(pct)), 3), min(pct)],
-        "busy_poll": runs[0]["busy_poll"], "pin_daemon": runs[0]["pin_daemon"],
+        "busy_poll": runs[0]["busy_poll"], "pin_daemon": runs[0]["pin_daemon"], "daemon_nice": runs[0]["daemon_nice"],
     }
 
 
@@ -557,6 +565,9 @@ def main() -> int:
                          "lateness, p99 ~3 ms at 1 kHz here, bunches frames); default: all made first")
     ap.add_argument("--pin-daemon", type=int, default=None, metavar="CPU",
                     help="run the daemon alone on this CPU, the emitter and clients on the others (Linux)")
+    ap.add_argument("--daemon-nice", type=int, default=0, metavar="N",
+                    help="run the daemon at this nice value (e.g. -10: ahead of the clients on a shared machine; "
+                         "negative needs root), as systemd's Nice= would")
     ap.add_argument("--busy-poll", action="store_true",
                     help="the daemon spins between frames (pipeline.busy_poll): no idle-CPU slowdown, one core busy")
     ap.add_argument("--queue-frames", type=int, default=2, help="pipeline.queue_frames of the daemon")

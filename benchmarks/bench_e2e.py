@@ -337,6 +337,8 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
     env["VSTSTREAM_PIPELINE_PROCESSING"] = args.processing
     env["VSTSTREAM_PIPELINE_QUEUE_FRAMES"] = str(args.queue_frames)
     env["VSTSTREAM_PIPELINE_BUSY_POLL"] = "true" if args.busy_poll else "false"
+    if args.stale_after_ms is not None:
+        env["VSTSTREAM_PIPELINE_STALE_AFTER_MS"] = str(args.stale_after_ms)
     prefix = ["-m", "cProfile", "-o", args.profile_daemon] if args.profile_daemon else []
     daemon = subprocess.Popen(
         [sys.executable, *prefix, "-m", "vststream", "serve", "--source", f"udp://127.0.0.1:{src_port}",
@@ -451,6 +453,7 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
         "scenario": name, "rate_hz": rate, "clients": n_clients, "busy_poll": bool(args.busy_poll),
         "pin_daemon": args.pin_daemon,
         "daemon_nice": args.daemon_nice,
+        "stale_after_ms": args.stale_after_ms,
         "emitter_pregenerated": not args.emitter_lazy,
         "seconds": round(wall, 1),
         "load_avg_1m": round(os.getloadavg()[0], 2),
@@ -571,6 +574,8 @@ def main() -> int:
     ap.add_argument("--busy-poll", action="store_true",
                     help="the daemon spins between frames (pipeline.busy_poll): no idle-CPU slowdown, one core busy")
     ap.add_argument("--queue-frames", type=int, default=2, help="pipeline.queue_frames of the daemon")
+    ap.add_argument("--stale-after-ms", type=float, default=None,
+                    help="pipeline.stale_after_ms of the daemon (default: the daemon's, 20)")
     ap.add_argument("--profile-daemon", metavar="FILE", default="",
                     help="run the daemon under cProfile and write its profile to FILE (figures are then slower)")
     ap.add_argument("--dump", metavar="PREFIX", default="",

@@ -293,6 +293,18 @@ async def test_stale_frames_are_dropped_unprocessed_and_a_clock_jump_is_followed
         assert got == set(range(40)) - set(range(20, 29)), mode
         assert reg.get("vststream_stale_dropped_total") == 9
         assert reg.get("vststream_dropped_total", stage="process") == 9
+    # pipeline.stale_after_ms = 200: a 100 ms stall is within it, every frame is kept
+    out = Collect()
+    reg = Registry()
+    pipe = Pipeline(
+        sources=[SourceSlot(url="list://a", factory=lambda: LaggingSource(
+            40, lambda i: 100_000 if 20 <= i < 30 else 0, lambda i: 0 if 20 < i < 30 else 0.003))],
+        routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))], publishers=[out], metrics=reg,
+        restart_sources=False, stale_after_us=200_000,
+    )
+    await _run(pipe, 0.6)
+    assert [f.frame for f in out.frames] == list(range(40))
+    assert reg.get("vststream_stale_dropped_total") == 0
     # from frame 10 on, the capture clock is 5 s behind for good, the frames come one at a time:
     # nothing newer is ever waiting, so none is dropped
     out = Collect()

@@ -119,6 +119,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "queue_frames": Key(int, 2, "frames that may wait for label + solve; beyond it the oldest is dropped",
                             lambda v: None if 1 <= v <= 1000 else "must be from 1 to 1000"),
         "restart_sources": Key(bool, True, "reopen a source that fails or ends, with a capped backoff"),
+        "stale_after_ms": Key((int, float), 20, "a frame this much further behind the stream's usual lag (ms) "
+                              "is skipped unprocessed while a newer one waits (latest wins, counted as stale "
+                              "drops); more keeps the frames of a short stall, published that much later",
+                              _positive),
         "busy_poll": Key(bool, False, "spin the event loop between frames while input flows (one core stays "
                          "busy): a CPU that idles between frames runs label + solve 1.6-1.8x slower "
                          "(docs/latency.md)"),

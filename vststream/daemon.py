@@ -327,6 +327,7 @@ class Daemon:
             restart_sources=bool(self.cfg.get("pipeline", "restart_sources")),
             processing=_pipeline_mode(str(self.cfg.get("pipeline", "processing"))),
             queue_frames=int(self.cfg.get("pipeline", "queue_frames")),
+            stale_after_us=round(1000 * float(self.cfg.get("pipeline", "stale_after_ms"))),
         )
 
     # -- running ---------------------------------------------------------------------------

@@ -204,6 +204,7 @@ class Pipeline:
         restart_sources: bool = True,
         processing: str = "auto",
         queue_frames: int = PROCESS_CHANNEL_CAPACITY,
+        stale_after_us: int = STALE_AFTER_US,
     ) -> None:
         if processing not in PROCESSING_MODES:
             raise ValueError(f"processing must be one of {', '.join(PROCESSING_MODES)}, got {processing!r}")
@@ -252,7 +253,8 @@ class Pipeline:
         self._lag_floor: list[int | None] = [None] * len(self.routes)
         self._stale_since: list[int | None] = [None] * len(self.routes)
         self._draining = [False] * len(self.routes)
-        self.stale_after_us = STALE_AFTER_US
+        #: ``STALE_AFTER_US`` unless the config says otherwise (``pipeline.stale_after_ms``)
+        self.stale_after_us = int(stale_after_us)
         self._fanout_hist = metrics.histogram("vststream_stage_latency_us", stage="fanout")
         metrics.add_collector(self._collect)
 
@@ -426,7 +428,7 @@ class Pipeline:
         floor = lag if floor is None else min(floor + LAG_DRIFT_US_PER_FRAME, lag)
         self._lag_floor[r_i] = floor
         excess = lag - floor
-        if excess <= (STALE_RESUME_US if self._draining[r_i] else self.stale_after_us):
+        if excess <= (min(STALE_RESUME_US, self.stale_after_us) if self._draining[r_i] else self.stale_after_us):
             self._stale_since[r_i] = None
             self._draining[r_i] = False
             return False

@@ -542,6 +542,7 @@ def summary(name: str, runs: list[dict[str, object]]) -> dict[str, object]:
         "p99_ms_median_min_max": [round(float(np.median(p99)), 3), min(p99), max(p99)],
         "worst_client_pct_median_min": [round(float(np.median(pct)), 3), min(pct)],
         "busy_poll": runs[0]["busy_poll"], "pin_daemon": runs[0]["pin_daemon"], "daemon_nice": runs[0]["daemon_nice"],
+        "stale_after_ms": runs[0]["stale_after_ms"],
     }
 
 

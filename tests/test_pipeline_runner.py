@@ -11,7 +11,7 @@ import numpy as np
 from tests.e2e.helpers import EchoProcessor, demo_skeleton
 from vststream.frames import MarkerFrame, PoseFrame, now_us
 from vststream.metrics import Registry
-from vststream.pipeline.runner import Pipeline, Route, SourceSlot
+from vststream.pipeline.runner import STALE_AFTER_US, Pipeline, Route, SourceSlot
 from vststream.publishers.base import Publisher
 from vststream.sources.base import Source, SourceInfo, SourceUrl
 
@@ -340,3 +340,21 @@ def test_stale_has_a_resume_level_and_a_jumped_capture_clock_is_followed_after_a
     assert pipe._stale(0, frame(5_010_000))
     assert not pipe._stale(0, frame(5_002_000))
     assert not pipe._stale(0, frame(5_010_000))
+
+
+def test_the_daemon_gives_its_pipeline_the_configured_stale_threshold() -> None:
+    from vststream import config
+    from vststream.daemon import Daemon
+
+    def build(environ: dict[str, str]) -> Pipeline:
+        cfg = config.build(environ=environ, cli={"": {"sources": ["udp://127.0.0.1:0"]}})
+        daemon = Daemon(cfg, processor_factory=lambda subjects: EchoProcessor(SKEL))
+        return daemon._build_pipeline([])
+
+    async def both() -> tuple[int, int]:
+        default, set_ = build({}), build({"VSTSTREAM_PIPELINE_STALE_AFTER_MS": "50"})
+        default.shutdown_executors()
+        set_.shutdown_executors()
+        return default.stale_after_us, set_.stale_after_us
+
+    assert asyncio.run(both()) == (STALE_AFTER_US, 50_000)

@@ -276,34 +276,32 @@ class LaggingSource(ListSource):
         return MarkerFrame.create(f.points, frame=f.frame, t_capture_us=now_us() - lag, source_id=f.source_id)
 
 
-async def test_stale_frames_are_dropped_unprocessed_and_a_clock_jump_is_followed() -> None:
-    for mode in ("auto", "inline"):
-        # frames 20..29 come at once, 100 ms late (they waited in a socket buffer): each one with a
-        # newer one behind it is dropped unprocessed, counted; 29, the newest, is processed
-        out = Collect()
-        reg = Registry()
-        pipe = Pipeline(
-            sources=[SourceSlot(url="list://a", factory=lambda: LaggingSource(
-                40, lambda i: 100_000 if 20 <= i < 30 else 0, lambda i: 0 if 20 < i < 30 else 0.003))],
-            routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))], publishers=[out], metrics=reg,
-            restart_sources=False, processing=mode,
-        )
-        await _run(pipe, 0.6)
-        got = {f.frame for f in out.frames}
-        assert got == set(range(40)) - set(range(20, 29)), mode
-        assert reg.get("vststream_stale_dropped_total") == 9
-        assert reg.get("vststream_dropped_total", stage="process") == 9
-    # pipeline.stale_after_ms = 200: a 100 ms stall is within it, every frame is kept
+async def _stalled_stream(mode: str, stale_after_us: int = STALE_AFTER_US) -> tuple[list[int], Registry]:
+    """40 frames 3 ms apart, but 20..29 come at once, 100 ms late (they waited in a socket
+    buffer): the frame numbers published, and the metrics."""
     out = Collect()
     reg = Registry()
     pipe = Pipeline(
         sources=[SourceSlot(url="list://a", factory=lambda: LaggingSource(
             40, lambda i: 100_000 if 20 <= i < 30 else 0, lambda i: 0 if 20 < i < 30 else 0.003))],
         routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))], publishers=[out], metrics=reg,
-        restart_sources=False, stale_after_us=200_000,
+        restart_sources=False, processing=mode, stale_after_us=stale_after_us,
     )
     await _run(pipe, 0.6)
-    assert [f.frame for f in out.frames] == list(range(40))
+    return [f.frame for f in out.frames], reg
+
+
+async def test_stale_frames_are_dropped_unprocessed_and_a_clock_jump_is_followed() -> None:
+    for mode in ("auto", "inline"):
+        # each of the late frames with a newer one behind it is dropped unprocessed, counted; 29,
+        # the newest, is processed
+        got, reg = await _stalled_stream(mode)
+        assert set(got) == set(range(40)) - set(range(20, 29)), mode
+        assert reg.get("vststream_stale_dropped_total") == 9
+        assert reg.get("vststream_dropped_total", stage="process") == 9
+    # pipeline.stale_after_ms = 200: a 100 ms stall is within it, every frame is kept
+    got, reg = await _stalled_stream("auto", stale_after_us=200_000)
+    assert got == list(range(40))
     assert reg.get("vststream_stale_dropped_total") == 0
     # from frame 10 on, the capture clock is 5 s behind for good, the frames come one at a time:
     # nothing newer is ever waiting, so none is dropped

@@ -7,6 +7,7 @@ in another process on loopback. Prints the figures of issue 5's Targets section.
     python benchmarks/bench_e2e.py --clients-impl raw   # a minimal RFC 6455 reader (cheaper per message)
     python benchmarks/bench_e2e.py --only 1000x10 --profile-daemon /tmp/d.prof   # where the daemon's time goes
     python benchmarks/bench_e2e.py --busy-poll          # the daemon spins between frames (pipeline.busy_poll)
+    python benchmarks/bench_e2e.py --busy-poll-above-hz 0   # ... never, not even at 1 kHz (the default spins from 500 Hz)
     python benchmarks/bench_e2e.py --pin-daemon 0       # the daemon alone on CPU 0, emitter and clients elsewhere
     python benchmarks/bench_e2e.py --repeats 3          # each scenario three times, then how many runs met the target
 
@@ -337,6 +338,8 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
     env["VSTSTREAM_PIPELINE_PROCESSING"] = args.processing
     env["VSTSTREAM_PIPELINE_QUEUE_FRAMES"] = str(args.queue_frames)
     env["VSTSTREAM_PIPELINE_BUSY_POLL"] = "true" if args.busy_poll else "false"
+    if args.busy_poll_above_hz is not None:
+        env["VSTSTREAM_PIPELINE_BUSY_POLL_ABOVE_HZ"] = str(args.busy_poll_above_hz)
     if args.stale_after_ms is not None:
         env["VSTSTREAM_PIPELINE_STALE_AFTER_MS"] = str(args.stale_after_ms)
     prefix = ["-m", "cProfile", "-o", args.profile_daemon] if args.profile_daemon else []
@@ -454,6 +457,7 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
         "pin_daemon": args.pin_daemon,
         "daemon_nice": args.daemon_nice,
         "stale_after_ms": args.stale_after_ms,
+        "busy_poll_above_hz": args.busy_poll_above_hz,
         "emitter_pregenerated": not args.emitter_lazy,
         "seconds": round(wall, 1),
         "load_avg_1m": round(os.getloadavg()[0], 2),
@@ -542,7 +546,7 @@ def summary(name: str, runs: list[dict[str, object]]) -> dict[str, object]:
         "p99_ms_median_min_max": [round(float(np.median(p99)), 3), min(p99), max(p99)],
         "worst_client_pct_median_min": [round(float(np.median(pct)), 3), min(pct)],
         "busy_poll": runs[0]["busy_poll"], "pin_daemon": runs[0]["pin_daemon"], "daemon_nice": runs[0]["daemon_nice"],
-        "stale_after_ms": runs[0]["stale_after_ms"],
+        "stale_after_ms": runs[0]["stale_after_ms"], "busy_poll_above_hz": runs[0]["busy_poll_above_hz"],
     }
 
 
@@ -574,6 +578,9 @@ def main() -> int:
                          "negative needs root), as systemd's Nice= would")
     ap.add_argument("--busy-poll", action="store_true",
                     help="the daemon spins between frames (pipeline.busy_poll): no idle-CPU slowdown, one core busy")
+    ap.add_argument("--busy-poll-above-hz", type=float, default=None, metavar="HZ",
+                    help="pipeline.busy_poll_above_hz of the daemon (default: the daemon's, 500; 0: the event "
+                         "loop idles between frames at any rate unless --busy-poll)")
     ap.add_argument("--queue-frames", type=int, default=2, help="pipeline.queue_frames of the daemon")
     ap.add_argument("--stale-after-ms", type=float, default=None,
                     help="pipeline.stale_after_ms of the daemon (default: the daemon's, 20)")

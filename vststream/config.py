@@ -126,6 +126,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "busy_poll": Key(bool, False, "spin the event loop between frames while input flows (one core stays "
                          "busy): a CPU that idles between frames runs label + solve 1.6-1.8x slower "
                          "(docs/latency.md)"),
+        "busy_poll_above_hz": Key((int, float), 500, "spin the event loop between frames, as busy_poll does, "
+                                  "while frames arrive at this rate or faster (Hz): at 1 kHz the daemon is "
+                                  "most of a core busy anyway and idle gaps cost it the most; 0 = only "
+                                  "with busy_poll", _non_negative),
     },
     "calibration": {
         "seconds": Key((int, float), 0, "calibrate every subject from this many seconds of live input at start "

@@ -51,6 +51,10 @@ LOOP_LAG_PERIOD_S = 0.01
 BUSY_POLL_IDLE_S = 0.2
 #: ... and checks this often (s) while a frame is in the worker thread.
 BUSY_POLL_WORKER_PAUSE_S = 0.001
+#: ``pipeline.busy_poll_above_hz``: the input rate is measured over windows this long (s); spinning
+#: stops below 90 % of the threshold (no flapping at a rate near it).
+BUSY_POLL_RATE_WINDOW_S = 0.5
+BUSY_POLL_RATE_HYSTERESIS = 0.9
 #: GIL switch interval with a processing thread (Python's default is 5 ms, longer than a frame).
 GIL_SWITCH_INTERVAL_S = 0.0005
 #: Young-generation threshold of the garbage collector once the daemon runs (Python's default is
@@ -370,8 +374,11 @@ class Daemon:
                 tasks = pipeline.start(tg)
                 lag = tg.create_task(self._loop_lag_probe(), name="loop-lag")
                 spin = None
-                if bool(self.cfg.get("pipeline", "busy_poll")):
-                    spin = tg.create_task(self._busy_poll(pipeline), name="busy-poll")
+                always = bool(self.cfg.get("pipeline", "busy_poll"))
+                above_hz = float(self.cfg.get("pipeline", "busy_poll_above_hz"))
+                if always or above_hz > 0:
+                    spin = tg.create_task(self._busy_poll(pipeline, always=always, above_hz=above_hz),
+                                          name="busy-poll")
                 calib = None
                 if self._calibration_tap is not None:
                     calib = tg.create_task(self._calibrate(subjects), name="calibration")
@@ -501,23 +508,39 @@ class Daemon:
         if self.cfg.get("", "log_format") == "json":
             log.info("%s", line.removeprefix("vststream: "))
 
-    async def _busy_poll(self, pipeline: Pipeline) -> None:
-        """``pipeline.busy_poll``: keep the event loop running (a zero-timeout poll per turn) while
-        frames arrive, so the CPU never drops into an idle state between frames. Measured on a
-        2-core VM: label + solve of a frame after a 4 ms idle gap took 1.6-1.8x as long as back to back
-        (docs/latency.md). After ``BUSY_POLL_IDLE_S`` without input it sleeps between checks: a
-        daemon with a silent source costs nothing. While a frame is in the worker thread it
-        pauses too."""
-        log.info("busy polling between frames while input flows (one core stays busy)")
+    async def _busy_poll(self, pipeline: Pipeline, *, always: bool = True, above_hz: float = 0.0) -> None:
+        """Keep the event loop running (a zero-timeout poll per turn) while frames arrive, so the
+        CPU never drops into an idle state between frames. Measured on a 2-core VM: label + solve
+        of a frame after a 4 ms idle gap took 1.6-1.8x as long as back to back (docs/latency.md).
+
+        ``always`` (``pipeline.busy_poll``): whatever the rate. Otherwise only while the input
+        rate is at least ``above_hz`` (``pipeline.busy_poll_above_hz``, measured over
+        ``BUSY_POLL_RATE_WINDOW_S``): at 1 kHz the daemon is most of a core busy anyway, and the
+        idle gaps cost the most there. After ``BUSY_POLL_IDLE_S`` without input it sleeps
+        between checks: a daemon with a silent (or slow) source costs nothing. While a frame is
+        in the worker thread it pauses too."""
+        if always:
+            log.info("busy polling between frames while input flows (one core stays busy)")
         seen = -1
         last = time.monotonic()
+        win_start, win_frames = last, 0
+        fast = always
         while True:
             n = sum(slot.frames for slot in pipeline.slots)
             now = time.monotonic()
             if n != seen:
                 seen = n
                 last = now
-            if now - last >= BUSY_POLL_IDLE_S:
+            if not always and now - win_start >= BUSY_POLL_RATE_WINDOW_S:
+                rate = (n - win_frames) / (now - win_start)
+                was = fast
+                fast = rate >= (above_hz * BUSY_POLL_RATE_HYSTERESIS if was else above_hz)
+                if fast != was:
+                    log.info("input at %.0f Hz: %s", rate,
+                             "busy polling between frames (one core stays busy)" if fast
+                             else f"event loop idles between frames again (below {above_hz:g} Hz)")
+                win_start, win_frames = now, n
+            if not fast or now - last >= BUSY_POLL_IDLE_S:
                 await asyncio.sleep(BUSY_POLL_IDLE_S / 4)
             elif pipeline.in_worker:
                 # a slow frame (a boot) runs in the worker thread: spinning would take the GIL from

@@ -30,7 +30,7 @@ def test_busy_poll_spins_while_frames_flow_and_rests_when_they_stop() -> None:
     pipeline = cast(Any, SimpleNamespace(slots=[slot], in_worker=0))
     daemon = cast(Any, Daemon.__new__(Daemon))
 
-    async def run() -> tuple[int, int, int]:
+    async def run() -> tuple[int, int, int, int]:
         task = asyncio.create_task(Daemon._busy_poll(daemon, pipeline))
         await asyncio.sleep(0.3)
         spinning = slot.reads
@@ -92,23 +92,26 @@ def test_busy_poll_above_hz_spins_only_while_the_input_rate_is_high() -> None:
         await asyncio.sleep(seconds)
         return slot.reads - before
 
-    async def run() -> tuple[int, int, int]:
+    async def run() -> tuple[int, int, int, int]:
         task = asyncio.create_task(Daemon._busy_poll(daemon, pipeline, always=False, above_hz=500.0))
         await asyncio.sleep(window + 0.1)  # a window at 100 Hz has passed
         slow = await reads_over(0.5)
         slot.set_rate(1000.0)
-        await asyncio.sleep(window + 0.2)  # a window at 1 kHz has passed
+        await asyncio.sleep(window + 0.1)  # one window at 1 kHz: a burst, maybe; not yet
+        burst = await reads_over(0.15)
+        await asyncio.sleep(window)  # a second one in a row
         fast = await reads_over(0.3)
         slot.set_rate(100.0)
         await asyncio.sleep(2 * window + 0.2)  # a whole window at 100 Hz again
         slow_again = await reads_over(0.5)
         task.cancel()
-        return slow, fast, slow_again
+        return slow, burst, fast, slow_again
 
-    slow, fast, slow_again = asyncio.run(run())
+    slow, burst, fast, slow_again = asyncio.run(run())
     # below the threshold: one check every BUSY_POLL_IDLE_S / 4 (10 in 0.5 s); above it: a check
     # per loop turn (tens of thousands a second here)
     rest_max = 0.5 / (BUSY_POLL_IDLE_S / 4) + 3
     assert slow <= rest_max
+    assert burst <= 0.15 / (BUSY_POLL_IDLE_S / 4) + 3
     assert fast > 1000
     assert slow_again <= rest_max

@@ -51,9 +51,12 @@ LOOP_LAG_PERIOD_S = 0.01
 BUSY_POLL_IDLE_S = 0.2
 #: ... and checks this often (s) while a frame is in the worker thread.
 BUSY_POLL_WORKER_PAUSE_S = 0.001
-#: ``pipeline.busy_poll_above_hz``: the input rate is measured over windows this long (s); spinning
-#: stops below 90 % of the threshold (no flapping at a rate near it).
+#: ``pipeline.busy_poll_above_hz``: the input rate is measured over windows this long (s). Spinning
+#: starts after two windows in a row at the threshold or above (a slower source catching up on a
+#: backlog, as the simulator does for up to 0.5 s, cannot fill two), and stops after one below 90 %
+#: of it (no flapping at a rate near it).
 BUSY_POLL_RATE_WINDOW_S = 0.5
+BUSY_POLL_RATE_WINDOWS_TO_START = 2
 BUSY_POLL_RATE_HYSTERESIS = 0.9
 #: GIL switch interval with a processing thread (Python's default is 5 ms, longer than a frame).
 GIL_SWITCH_INTERVAL_S = 0.0005
@@ -514,9 +517,9 @@ class Daemon:
         of a frame after a 4 ms idle gap took 1.6-1.8x as long as back to back (docs/latency.md).
 
         ``always`` (``pipeline.busy_poll``): whatever the rate. Otherwise only while the input
-        rate is at least ``above_hz`` (``pipeline.busy_poll_above_hz``, measured over
-        ``BUSY_POLL_RATE_WINDOW_S``): at 1 kHz the daemon is most of a core busy anyway, and the
-        idle gaps cost the most there. After ``BUSY_POLL_IDLE_S`` without input it sleeps
+        rate is at least ``above_hz`` (``pipeline.busy_poll_above_hz``; measured over
+        ``BUSY_POLL_RATE_WINDOW_S`` windows, see there): at 1 kHz the daemon is most of a core
+        busy anyway, and the idle gaps cost the most there. After ``BUSY_POLL_IDLE_S`` without input it sleeps
         between checks: a daemon with a silent (or slow) source costs nothing. While a frame is
         in the worker thread it pauses too."""
         if always:
@@ -525,6 +528,7 @@ class Daemon:
         last = time.monotonic()
         win_start, win_frames = last, 0
         fast = always
+        high_windows = 0  # windows in a row at the threshold or above
         while True:
             n = sum(slot.frames for slot in pipeline.slots)
             now = time.monotonic()
@@ -534,7 +538,11 @@ class Daemon:
             if not always and now - win_start >= BUSY_POLL_RATE_WINDOW_S:
                 rate = (n - win_frames) / (now - win_start)
                 was = fast
-                fast = rate >= (above_hz * BUSY_POLL_RATE_HYSTERESIS if was else above_hz)
+                high_windows = high_windows + 1 if rate >= above_hz else 0
+                if was:
+                    fast = rate >= above_hz * BUSY_POLL_RATE_HYSTERESIS
+                else:
+                    fast = high_windows >= BUSY_POLL_RATE_WINDOWS_TO_START
                 if fast != was:
                     log.info("input at %.0f Hz: %s", rate,
                              "busy polling between frames (one core stays busy)" if fast

@@ -30,7 +30,7 @@ def test_busy_poll_spins_while_frames_flow_and_rests_when_they_stop() -> None:
     pipeline = cast(Any, SimpleNamespace(slots=[slot], in_worker=0))
     daemon = cast(Any, Daemon.__new__(Daemon))
 
-    async def run() -> tuple[int, int, int, int]:
+    async def run() -> tuple[int, int, int]:
         task = asyncio.create_task(Daemon._busy_poll(daemon, pipeline))
         await asyncio.sleep(0.3)
         spinning = slot.reads

@@ -519,9 +519,9 @@ class Daemon:
         ``always`` (``pipeline.busy_poll``): whatever the rate. Otherwise only while the input
         rate is at least ``above_hz`` (``pipeline.busy_poll_above_hz``; measured over
         ``BUSY_POLL_RATE_WINDOW_S`` windows, see there): at 1 kHz the daemon is most of a core
-        busy anyway, and the idle gaps cost the most there. After ``BUSY_POLL_IDLE_S`` without input it sleeps
-        between checks: a daemon with a silent (or slow) source costs nothing. While a frame is
-        in the worker thread it pauses too."""
+        busy anyway, and the idle gaps cost the most there. After ``BUSY_POLL_IDLE_S`` without
+        input it sleeps between checks: a daemon with a silent (or slow) source costs nothing.
+        While a frame is in the worker thread it pauses too."""
         if always:
             log.info("busy polling between frames while input flows (one core stays busy)")
         seen = -1

@@ -255,6 +255,8 @@ class Pipeline:
         self._draining = [False] * len(self.routes)
         #: ``STALE_AFTER_US`` unless the config says otherwise (``pipeline.stale_after_ms``)
         self.stale_after_us = int(stale_after_us)
+        #: while draining a backlog, "fresh" again within this (never above the threshold itself)
+        self._stale_resume_us = min(STALE_RESUME_US, self.stale_after_us)
         self._fanout_hist = metrics.histogram("vststream_stage_latency_us", stage="fanout")
         metrics.add_collector(self._collect)
 
@@ -428,7 +430,7 @@ class Pipeline:
         floor = lag if floor is None else min(floor + LAG_DRIFT_US_PER_FRAME, lag)
         self._lag_floor[r_i] = floor
         excess = lag - floor
-        if excess <= (min(STALE_RESUME_US, self.stale_after_us) if self._draining[r_i] else self.stale_after_us):
+        if excess <= (self._stale_resume_us if self._draining[r_i] else self.stale_after_us):
             self._stale_since[r_i] = None
             self._draining[r_i] = False
             return False

@@ -16,16 +16,25 @@ from tests.skeletons import full_body
 from vststream.kinematics import Skeleton, forward
 from vststream.labeling.assign import CHI2_3_999, _build_numba, _finish_numba, _finish_numpy, assign
 from vststream.labeling.kernels import (
+    nb_all_finite,
+    nb_any,
+    nb_bad_residuals,
     nb_chain_groups,
+    nb_finite_rows,
     nb_group_selection,
     nb_lone_labels,
     nb_mirrored,
     nb_observed,
     nb_pairwise_sum,
     nb_pose_markers,
+    nb_reacquired,
+    nb_reject_limit,
     nb_rigid_check,
     nb_rigid_consistency,
+    nb_round1_free,
     nb_round2_sigma,
+    nb_round2_split,
+    nb_same_labels,
     nb_tight_sigma,
     nb_update_state,
     nb_valid_points,
@@ -485,6 +494,88 @@ def test_valid_points_and_observation_kernels() -> None:
         use = (lab >= 0) & ~skip
         obs[use] = pts[lab[use]] if n else obs[use]
         np.testing.assert_array_equal(nb_observed(lab.astype(np.int64), skip, pts), obs)
+
+
+def test_mask_kernels_of_the_step_equal_their_numpy_expressions() -> None:
+    """The small per-frame tests of ``Labeler.step`` / ``_update_state`` and
+    ``FrameProcessor.process`` give what the numpy expressions they replace gave, with NaN, inf,
+    empty arrays, forced ids and ties at the limits."""
+    rng = np.random.default_rng(43)
+    specials = np.array([np.nan, np.inf, -np.inf])
+    for it in range(200):
+        m = int(rng.integers(0, 45))
+        n = int(rng.integers(0, 60))
+        # finiteness of points (rows), of a pose and its markers
+        pts = rng.uniform(-3000.0, 3000.0, (n, 3))
+        odd = rng.random((n, 3)) < 0.03
+        pts[odd] = rng.choice(specials, int(odd.sum()))
+        fin, n_nonfinite = nb_finite_rows(pts)
+        np.testing.assert_array_equal(fin, np.isfinite(pts).all(axis=1))
+        assert n_nonfinite == int((~np.isfinite(pts).all(axis=1)).sum())
+        q = rng.normal(size=int(rng.integers(0, 50)))
+        x = rng.normal(size=(m, 3))
+        if it % 3 == 0 and q.size:
+            q[rng.integers(q.size)] = rng.choice(specials)
+        if it % 5 == 0 and m:
+            x[rng.integers(m), rng.integers(3)] = rng.choice(specials)
+        assert nb_all_finite(q, x) == bool(np.isfinite(q).all() and np.isfinite(x).all())
+        # round 1: unlabeled markers seen recently
+        lab = np.where(rng.random(m) < 0.5, rng.integers(0, max(n, 1), m), -1).astype(np.int64)
+        miss = rng.choice(np.array([0, 1, 5, 9, 10, 11, 10**6]), m).astype(np.int64)
+        np.testing.assert_array_equal(nb_round1_free(lab, miss, 10), np.flatnonzero((lab < 0) & (miss < 10)))
+        # round 2: which round-1 labels stand
+        amb = rng.random(m) < 0.3
+        f = np.where(rng.random(m) < 0.5, lab, rng.integers(-1, max(n, 1), m)).astype(np.int64)
+        for forced in (None, f):
+            lab_np, lab_nb = lab.copy(), lab.copy()
+            claimed_np = rng.random(max(n, 1)) < 0.2
+            claimed_nb = claimed_np.copy()
+            kf = (lab_np >= 0) & (forced is not None) & (lab_np == (forced if forced is not None else -2))
+            keep = kf | ((lab_np >= 0) & ~amb)
+            lab_np[~keep] = -1
+            used_np = lab_np.copy()
+            claimed_np[lab_np[keep]] = True
+            used_nb, redo = nb_round2_split(lab_nb, amb, forced if forced is not None else np.zeros(0, np.int64),
+                                            forced is not None, claimed_nb)
+            np.testing.assert_array_equal(lab_nb, lab_np)
+            np.testing.assert_array_equal(used_nb, used_np)
+            np.testing.assert_array_equal(redo, np.flatnonzero(~keep))
+            np.testing.assert_array_equal(claimed_nb, claimed_np)
+            assert used_nb is not lab_nb
+        other = lab.copy()
+        if m and it % 2:
+            other[rng.integers(m)] += 1
+        assert nb_same_labels(lab, other) == np.array_equal(lab, other)
+        assert not nb_same_labels(lab, lab[: max(m - 1, 0)]) or m == 0
+        # residual rejection and re-acquisition
+        res = rng.uniform(0.0, 20.0, m)
+        res[rng.random(m) < 0.1] = np.nan
+        res[rng.random(m) < 0.05] = np.inf
+        limit = rng.choice(np.array([5.0, 8.0, 12.0]), m)
+        if m:
+            res[0] = limit[0]  # a tie is not over the limit
+        bad, n_bad = nb_bad_residuals(lab, res, limit)
+        want = (lab >= 0) & np.isfinite(res) & (res > limit)
+        np.testing.assert_array_equal(bad, want)
+        assert n_bad == int(want.sum())
+        sel = np.flatnonzero(rng.random(m) < 0.5).astype(np.int64)
+        col = np.where(rng.random(sel.size) < 0.6, rng.integers(0, 50, sel.size), -1).astype(np.int64)
+        r, n_r = nb_reacquired(col, miss, sel, 10)
+        want_r = (col >= 0) & (miss[sel] >= 10)
+        np.testing.assert_array_equal(r, want_r)
+        assert n_r == int(want_r.sum())
+        b = rng.random(m) < 0.05
+        assert nb_any(b) == bool(b.any())
+        base = rng.uniform(1.0, 4.0, m)
+        resid_ms = rng.uniform(0.0, 60.0, m)
+        rms_ema = float(rng.uniform(0.0, 8.0))
+        sig = nb_tight_sigma(np.arange(m, dtype=np.int64), base, resid_ms, rms_ema, 3.0, 1.5, 2.5)
+        np.testing.assert_array_equal(nb_reject_limit(base, resid_ms, rms_ema, 3.0, 1.5, 2.5, 4.0, 8.0),
+                                      np.maximum(4.0 * sig, 8.0))
+    # NaN in the residual history stays NaN in the limit, as np.maximum keeps it
+    lim = nb_reject_limit(np.ones(2), np.array([np.nan, 4.0]), 0.0, 3.0, 1.5, 2.5, 4.0, 8.0)
+    sig = nb_tight_sigma(np.arange(2, dtype=np.int64), np.ones(2), np.array([np.nan, 4.0]), 0.0, 3.0, 1.5, 2.5)
+    np.testing.assert_array_equal(lim, np.maximum(4.0 * sig, 8.0))
 
 
 def test_chain_group_tests_numba_equals_numpy(skel: Skeleton) -> None:

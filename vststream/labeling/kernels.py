@@ -16,7 +16,10 @@ For ``labeler.py`` (one compiled call instead of 5–20 small numpy calls each):
 - ``nb_rigid_consistency``: ``Labeler._rigid_consistency`` (``rigid_consistency_numpy``).
 - ``nb_rigid_check``: ``Labeler._rigid_check`` (``rigid_check_numpy``).
 - ``nb_valid_points`` / ``nb_observed``: the point validity test and the solver's observation
-  of ``Labeler.step``.
+  of ``Labeler.step``; ``nb_round1_free``, ``nb_round2_split``, ``nb_same_labels`` and
+  ``nb_bad_residuals``, ``nb_reacquired``, ``nb_reject_limit`` and ``nb_any`` its per-frame mask tests (each replaces one to five numpy calls of a few
+  µs on 40 markers), ``nb_all_finite`` the finiteness test of ``Labeler._update_state`` and
+  ``nb_finite_rows`` that of ``FrameProcessor.process``.
 - ``nb_pose_markers``: the marker figures of ``FrameProcessor._subject_pose`` (``pose_markers_numpy``).
 - ``nb_tight_sigma`` / ``nb_round2_sigma``: ``Labeler._tight_sigma`` / ``_round2_sigma``.
 - ``nb_group_selection`` / ``nb_lone_labels``: the groups ``Labeler._search_lost_segments`` looks
@@ -673,6 +676,145 @@ def nb_valid_points(points: FloatArray, max_abs: float) -> tuple[BoolArray, int]
         if not ok:
             bad += 1
     return valid, bad
+
+
+@njit
+def nb_finite_rows(points: FloatArray) -> tuple[BoolArray, int]:
+    """(finite (N,), count of rows that are not): a row is finite when all three coordinates are
+    (``np.isfinite(points).all(axis=1)``)."""
+    n = points.shape[0]
+    out = np.empty(n, dtype=np.bool_)
+    bad = 0
+    for i in range(n):
+        ok = np.isfinite(points[i, 0]) and np.isfinite(points[i, 1]) and np.isfinite(points[i, 2])
+        out[i] = ok
+        if not ok:
+            bad += 1
+    return out, bad
+
+
+@njit
+def nb_all_finite(q: FloatArray, x: FloatArray) -> bool:
+    """Whether every entry of q (D,) and x (M, 3) is finite (``np.isfinite(q).all() and
+    np.isfinite(x).all()``)."""
+    for i in range(q.shape[0]):
+        if not np.isfinite(q[i]):
+            return False
+    for i in range(x.shape[0]):
+        for j in range(x.shape[1]):
+            if not np.isfinite(x[i, j]):
+                return False
+    return True
+
+
+@njit
+def nb_round1_free(lab: IntArray, miss: IntArray, reacq_after: int) -> IntArray:
+    """The markers round 1 assigns: unlabeled and unseen for fewer than ``reacq_after`` frames
+    (``np.flatnonzero((lab < 0) & (miss < reacq_after))``)."""
+    n = 0
+    for k in range(lab.shape[0]):
+        if lab[k] < 0 and miss[k] < reacq_after:
+            n += 1
+    out = np.empty(n, dtype=np.int64)
+    j = 0
+    for k in range(lab.shape[0]):
+        if lab[k] < 0 and miss[k] < reacq_after:
+            out[j] = k
+            j += 1
+    return out
+
+
+@njit
+def nb_round2_split(
+    lab: IntArray, amb: BoolArray, forced: IntArray, has_forced: bool, claimed: BoolArray
+) -> tuple[IntArray, IntArray]:
+    """Which round-1 labels stand (``Labeler.step``): a label kept by its id (``has_forced`` and
+    ``lab == forced``) or unambiguous. The others are cleared in ``lab``, the kept points are marked
+    in ``claimed``. Returns (a copy of ``lab`` after that, the cleared markers' indices)."""
+    m = lab.shape[0]
+    redo_mask = np.zeros(m, dtype=np.bool_)
+    n_redo = 0
+    for k in range(m):
+        p = lab[k]
+        if p >= 0 and ((has_forced and p == forced[k]) or not amb[k]):
+            claimed[p] = True
+        else:
+            lab[k] = -1
+            redo_mask[k] = True
+            n_redo += 1
+    redo = np.empty(n_redo, dtype=np.int64)
+    j = 0
+    for k in range(m):
+        if redo_mask[k]:
+            redo[j] = k
+            j += 1
+    return lab.copy(), redo
+
+
+@njit
+def nb_same_labels(a: IntArray, b: IntArray) -> bool:
+    """``np.array_equal(a, b)`` for two label arrays."""
+    if a.shape[0] != b.shape[0]:
+        return False
+    for k in range(a.shape[0]):  # noqa: SIM110 - numba compiles the explicit loop
+        if a[k] != b[k]:
+            return False
+    return True
+
+
+@njit
+def nb_bad_residuals(lab: IntArray, res: FloatArray, limit: FloatArray) -> tuple[BoolArray, int]:
+    """(bad (M,), count): labeled markers whose residual is finite and over its limit
+    (``(lab >= 0) & np.isfinite(res) & (res > limit)``)."""
+    m = lab.shape[0]
+    bad = np.empty(m, dtype=np.bool_)
+    n = 0
+    for k in range(m):
+        b = lab[k] >= 0 and np.isfinite(res[k]) and res[k] > limit[k]
+        bad[k] = b
+        if b:
+            n += 1
+    return bad, n
+
+
+@njit
+def nb_any(b: BoolArray) -> bool:
+    """``b.any()`` for a small mask (numpy's reduction costs a few µs per call)."""
+    for k in range(b.shape[0]):  # noqa: SIM110 - numba compiles the explicit loop
+        if b[k]:
+            return True
+    return False
+
+
+@njit
+def nb_reacquired(col: IntArray, miss: IntArray, m: IntArray, reacq_after: int) -> tuple[BoolArray, int]:
+    """(mask, count) of the round-2 labels that re-acquire a marker: labeled, and marker ``m[i]``
+    unseen for at least ``reacq_after`` frames (``(col >= 0) & (miss[m] >= reacq_after)``)."""
+    out = np.empty(col.shape[0], dtype=np.bool_)
+    n = 0
+    for i in range(col.shape[0]):
+        r = col[i] >= 0 and miss[m[i]] >= reacq_after
+        out[i] = r
+        if r:
+            n += 1
+    return out, n
+
+
+@njit
+def nb_reject_limit(
+    base_sigma: FloatArray, resid_ms: FloatArray, rms_ema: float, sigma_tight_mm: float, subject_rms_factor: float,
+    resid_factor: float, reject_sigma: float, floor_mm: float,
+) -> FloatArray:
+    """Every marker's residual limit after the fit: ``np.maximum(reject_sigma * tight sigma,
+    floor_mm)`` with the tight sigma of ``nb_tight_sigma`` (NaN stays NaN, as in numpy)."""
+    m = base_sigma.shape[0]
+    sig = nb_tight_sigma(np.arange(m), base_sigma, resid_ms, rms_ema, sigma_tight_mm, subject_rms_factor,
+                         resid_factor)
+    out = np.empty(m)
+    for k in range(m):
+        v = reject_sigma * sig[k]
+        out[k] = floor_mm if floor_mm > v else v
+    return out
 
 
 @njit

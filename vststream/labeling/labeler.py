@@ -61,6 +61,9 @@ from vststream.labeling.chains import (
     search_chain,
 )
 from vststream.labeling.kernels import (
+    nb_all_finite,
+    nb_any,
+    nb_bad_residuals,
     nb_chain_bookkeeping,
     nb_chain_due,
     nb_chain_groups,
@@ -68,9 +71,14 @@ from vststream.labeling.kernels import (
     nb_lone_labels,
     nb_mirrored,
     nb_observed,
+    nb_reacquired,
+    nb_reject_limit,
     nb_rigid_check,
     nb_rigid_consistency,
+    nb_round1_free,
     nb_round2_sigma,
+    nb_round2_split,
+    nb_same_labels,
     nb_search_lost_segments,
     nb_swap_due,
     nb_tight_sigma,
@@ -97,6 +105,8 @@ BoolArray = npt.NDArray[np.bool_]
 MAX_ABS_MM = 1.0e6
 #: the search's angle bound as the kernel takes it
 _SEARCH_COS_MIN = float(np.cos(SEARCH_MAX_ANGLE_RAD))
+#: the forced ids of a subject without any (``nb_round2_split`` reads it only when told there are)
+_NO_FORCED = np.zeros(0, dtype=np.int64)
 #: Subject states.
 BOOTING = 0
 TRACKING = 1
@@ -494,7 +504,7 @@ class Labeler:
         for i in tracked:
             # markers unseen for a while are re-acquired in round 2 / the group search, never with
             # a wide round-1 gate (that is where a ghost next to a hidden segment gets taken)
-            free_m = np.flatnonzero((labels[i] < 0) & (self.tracks[i].miss < cfg.reacq_after_frames))
+            free_m = nb_round1_free(labels[i], self.tracks[i].miss, cfg.reacq_after_frames)
             rows_s.append(i)
             rows_m.append(free_m)
         amb1: dict[int, BoolArray] = {i: np.zeros(self.tracks[i].skel.n_markers, dtype=bool) for i in tracked}
@@ -549,14 +559,10 @@ class Labeler:
         rows_m = []
         for i in tracked:
             f = forced_l[i]
-            lab = labels[i]
-            kf = (lab >= 0) & (f is not None) & (lab == (f if f is not None else -2))
-            keep = kf | ((lab >= 0) & ~amb1[i])
-            lab[~keep] = -1
-            used1[i] = lab.copy()
-            claimed2[lab[keep]] = True
+            used1[i], redo = nb_round2_split(labels[i], amb1[i], f if f is not None else _NO_FORCED, f is not None,
+                                             claimed2)
             rows_s.append(i)
-            rows_m.append(np.flatnonzero(~keep))
+            rows_m.append(redo)
         if tracked and n and sum(m.size for m in rows_m):
             pred_rows = np.concatenate(
                 [np.asarray(fits1[i].model_markers)[m] for i, m in zip(rows_s, rows_m, strict=True)]
@@ -571,8 +577,8 @@ class Labeler:
                 amb = a.ambiguous[o : o + m.size]
                 t = self.tracks[i]
                 # re-acquisitions: only unambiguous and rigidly consistent
-                reacq = (col >= 0) & (t.miss[m] >= cfg.reacq_after_frames)
-                if reacq.any():
+                reacq, n_reacq = nb_reacquired(col, t.miss, m, cfg.reacq_after_frames)
+                if n_reacq:
                     col[reacq & amb] = -1
                     labels[i][m] = col
                     self._rigid_check(t, labels[i], points, m[reacq & ~amb], pred_rows[o : o + m.size][reacq & ~amb])
@@ -610,7 +616,7 @@ class Labeler:
             q_ref = np.asarray(fits1[i].q)
             if i in chain_q:
                 q_ref = chain_q[i]  # the arm found by the chain search is posed there, not at fit 1
-            if np.array_equal(lab, used1[i]) and (forced_l[i] is None):
+            if forced_l[i] is None and nb_same_labels(lab, used1[i]):
                 fit = fits1[i]  # round 2 changed nothing: the first fit stands
             else:
                 ts = time.perf_counter_ns()
@@ -619,14 +625,14 @@ class Labeler:
                 if i in flipped:
                     q_ref = np.asarray(fit.q)  # the turned child's new pose is the reference
                 solve_ns += time.perf_counter_ns() - ts
-            sig = self._tight_sigma(t, np.arange(t.skel.n_markers))
-            limit = np.maximum(cfg.reject_sigma * sig, cfg.reject_floor_mm)
+            limit = nb_reject_limit(t.base_sigma, t.resid_ms, float(t.rms_ema), cfg.sigma_tight_mm, cfg.subject_rms_factor,
+                                    cfg.resid_factor, float(cfg.reject_sigma), float(cfg.reject_floor_mm))
             # residual-based rejection, worst first: one bad label spreads residual over its chain,
             # so drop the worst offenders and refit from the first fit before judging the rest
             for _ in range(cfg.reject_rounds):
                 res = np.asarray(fit.residuals, dtype=np.float64)
-                bad = (lab >= 0) & np.isfinite(res) & (res > limit)
-                if not bad.any():
+                bad, n_bad = nb_bad_residuals(lab, res, limit)
+                if not n_bad:
                     break
                 worst = bad & (res >= 0.7 * float(res[bad].max()))
                 self.stats["rejected"] += int(worst.sum())
@@ -635,8 +641,8 @@ class Labeler:
                 fit = self._fit_labels(t, lab, points, q_ref, cfg.iterations_round2)
                 solve_ns += time.perf_counter_ns() - ts
             res = np.asarray(fit.residuals, dtype=np.float64)
-            bad = (lab >= 0) & np.isfinite(res) & (res > limit)
-            if bad.any():
+            bad, n_bad = nb_bad_residuals(lab, res, limit)
+            if n_bad:
                 # segments whose residuals still blow up: lost (labels dropped, searched for next frames)
                 for s in np.unique(t.skel.marker_segment[bad]):
                     sm = t.seg_markers[int(s)]
@@ -1115,11 +1121,11 @@ class Labeler:
             t.rms_ema = rms if t.rms_ema == 0.0 else 0.95 * t.rms_ema + 0.05 * rms
         q = np.asarray(fit.q, dtype=np.float64)
         x = np.asarray(fit.model_markers, dtype=np.float64)
-        if np.isfinite(q).all() and np.isfinite(x).all():
-            doubt = t.pose_doubt.copy()
-            if doubt.any():
-                doubt &= ~(np.bincount(t.skel.marker_segment[lab >= 0], minlength=t.skel.n_segments) > 0)
-            if doubt.any():
+        if nb_all_finite(q, x):
+            doubt = t.pose_doubt
+            if nb_any(doubt):
+                doubt = doubt & ~(np.bincount(t.skel.marker_segment[lab >= 0], minlength=t.skel.n_segments) > 0)
+            if nb_any(doubt):
                 # a segment fitted to a wrong label (a finger on a wrist marker's point) holds a pose
                 # far from its markers; the reference pose is the better guess for its re-acquisition
                 from vststream.kinematics.forward import forward

@@ -30,7 +30,7 @@ from vststream.frames import NO_ID, MarkerFrame, PoseFrame, SubjectPose
 from vststream.kinematics.forward import forward, seg2parent
 from vststream.kinematics.tree import Skeleton
 from vststream.labeling.boot import SolverLike
-from vststream.labeling.kernels import nb_pose_markers
+from vststream.labeling.kernels import nb_finite_rows, nb_pose_markers
 from vststream.labeling.labeler import Labeler, LabelerConfig, LabelResult
 from vststream.labeling.rate import RateEstimator
 from vststream.solving import Solver
@@ -146,8 +146,8 @@ class FrameProcessor:
         latency: dict[str, int] = {}
         try:
             pts = np.asarray(frame.points, dtype=np.float64).reshape(-1, 3)
-            finite: npt.NDArray[np.bool_] = np.asarray(np.isfinite(pts).all(axis=1), dtype=bool).reshape(-1)
-            if not finite.all():
+            finite, n_nonfinite = nb_finite_rows(pts)
+            if n_nonfinite:
                 pts = np.where(finite[:, None], pts, 1e12)  # never labeled (absurd), dropped below
             forced = self._forced(frame, pts.shape[0])
             if self._rate is not None:

@@ -32,6 +32,7 @@ from vststream.labeling.kernels import (
     nb_rigid_check,
     nb_rigid_consistency,
     nb_round1_free,
+    nb_round1_rows,
     nb_round2_sigma,
     nb_round2_split,
     nb_same_labels,
@@ -41,6 +42,7 @@ from vststream.labeling.kernels import (
     pose_markers_numpy,
     rigid_check_numpy,
     rigid_consistency_numpy,
+    round1_rows_numpy,
     update_state_numpy,
 )
 from vststream.labeling.predict import MAX_GAP_FRAMES, Predictor, prediction_sigma
@@ -576,6 +578,27 @@ def test_mask_kernels_of_the_step_equal_their_numpy_expressions() -> None:
     lim = nb_reject_limit(np.ones(2), np.array([np.nan, 4.0]), 0.0, 3.0, 1.5, 2.5, 4.0, 8.0)
     sig = nb_tight_sigma(np.arange(2, dtype=np.int64), np.ones(2), np.array([np.nan, 4.0]), 0.0, 3.0, 1.5, 2.5)
     np.testing.assert_array_equal(lim, np.maximum(4.0 * sig, 8.0))
+
+
+def test_round1_rows_numba_equal_numpy() -> None:
+    """Round 1's predicted rows and gate sigmas (vouched markers widened, unseen ones growing,
+    capped) equal the numpy reference, which is the labeler's former code."""
+    rng = np.random.default_rng(47)
+    for it in range(100):
+        mk = int(rng.integers(1, 45))
+        pred = rng.normal(0.0, 500.0, (mk, 3))
+        m = np.flatnonzero(rng.random(mk) < 0.7).astype(np.int64)
+        base = rng.uniform(1.0, 4.0, mk)
+        vouched = rng.random(mk) < 0.3
+        resid_ms = rng.uniform(0.0, 900.0, mk)
+        miss = rng.choice(np.array([0, 1, 2, 7, 10**4, 10**6]), mk).astype(np.int64)
+        gap = int(rng.integers(1, 4))
+        args = (pred, m, base, bool(it % 2), vouched, resid_ms, 3.0, miss, gap, 6.0 * gap, 3.0, 40.0)
+        rows_nb, sig_nb = nb_round1_rows(*args)
+        rows_np, sig_np = round1_rows_numpy(*args)
+        np.testing.assert_array_equal(rows_nb, rows_np)
+        np.testing.assert_array_equal(sig_nb, sig_np)
+        assert rows_nb.shape == (m.size, 3) and sig_nb.shape == (m.size,)
 
 
 def test_chain_group_tests_numba_equals_numpy(skel: Skeleton) -> None:

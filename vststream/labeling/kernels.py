@@ -17,7 +17,7 @@ For ``labeler.py`` (one compiled call instead of 5–20 small numpy calls each):
 - ``nb_rigid_check``: ``Labeler._rigid_check`` (``rigid_check_numpy``).
 - ``nb_valid_points`` / ``nb_observed``: the point validity test and the solver's observation
   of ``Labeler.step``; ``nb_round1_free``, ``nb_round2_split``, ``nb_same_labels`` and
-  ``nb_bad_residuals``, ``nb_reacquired``, ``nb_reject_limit`` and ``nb_any`` its per-frame mask tests (each replaces one to five numpy calls of a few
+  ``nb_bad_residuals``, ``nb_round1_rows`` (``round1_rows_numpy``), ``nb_reacquired``, ``nb_reject_limit`` and ``nb_any`` its per-frame mask tests (each replaces one to five numpy calls of a few
   µs on 40 markers), ``nb_all_finite`` the finiteness test of ``Labeler._update_state`` and
   ``nb_finite_rows`` that of ``FrameProcessor.process``.
 - ``nb_pose_markers``: the marker figures of ``FrameProcessor._subject_pose`` (``pose_markers_numpy``).
@@ -815,6 +815,59 @@ def nb_reject_limit(
         v = reject_sigma * sig[k]
         out[k] = floor_mm if floor_mm > v else v
     return out
+
+
+def round1_rows_numpy(
+    pred_markers: FloatArray, m: IntArray, base_sigma: FloatArray, any_vouched: bool, vouched: BoolArray,
+    resid_ms: FloatArray, sigma_tight_mm: float, miss: IntArray, gap: int, sigma_pred_mm: float, growth_mm: float,
+    cap_mm: float,
+) -> tuple[FloatArray, FloatArray]:
+    """Round 1's rows of ``Labeler.step`` for markers m: their predicted positions (k, 3) and gate
+    sigmas (k,) (the reference of ``nb_round1_rows``).
+
+    The noise sigma is the marker's own; for a marker a chain search placed (``vouched``, until it
+    is next unlabeled) it is widened by twice the part of its residual history above the tight
+    floor: a model marker 30 mm off its subject's marker keeps its label through round 1 instead of
+    being dropped and pulling its segment away. Not for every marker: a wrong label's residual
+    history would widen its own gate and keep it. The prediction's uncertainty is added as
+    ``predict.prediction_sigma`` does, growing with the frames unseen (times ``gap``)."""
+    if not any_vouched:
+        base = base_sigma[m]
+    else:
+        excess = np.where(vouched[m], np.maximum(resid_ms[m] - sigma_tight_mm**2, 0.0), 0.0)
+        base = np.sqrt(base_sigma[m] ** 2 + 4.0 * excess)
+    unseen = np.minimum(miss[m], 10**4) * gap
+    pred = np.minimum(sigma_pred_mm + growth_mm * unseen.astype(np.float64), cap_mm)
+    out: FloatArray = np.sqrt(base * base + pred * pred)
+    return pred_markers[m], out
+
+
+@njit
+def nb_round1_rows(
+    pred_markers: FloatArray, m: IntArray, base_sigma: FloatArray, any_vouched: bool, vouched: BoolArray,
+    resid_ms: FloatArray, sigma_tight_mm: float, miss: IntArray, gap: int, sigma_pred_mm: float, growth_mm: float,
+    cap_mm: float,
+) -> tuple[FloatArray, FloatArray]:
+    """``round1_rows_numpy`` in one call."""
+    k = m.shape[0]
+    rows = np.empty((k, 3))
+    sig = np.empty(k)
+    st2 = sigma_tight_mm * sigma_tight_mm
+    for i in range(k):
+        j = m[i]
+        rows[i, 0] = pred_markers[j, 0]
+        rows[i, 1] = pred_markers[j, 1]
+        rows[i, 2] = pred_markers[j, 2]
+        b = base_sigma[j]
+        if any_vouched:
+            e = 0.0
+            if vouched[j]:
+                v = resid_ms[j] - st2
+                e = 0.0 if v < 0.0 else v
+            b = np.sqrt(b * b + 4.0 * e)
+        p = min(sigma_pred_mm + growth_mm * float(min(miss[j], 10**4) * gap), cap_mm)
+        sig[i] = np.sqrt(b * b + p * p)
+    return rows, sig
 
 
 @njit

@@ -76,6 +76,7 @@ from vststream.labeling.kernels import (
     nb_rigid_check,
     nb_rigid_consistency,
     nb_round1_free,
+    nb_round1_rows,
     nb_round2_sigma,
     nb_round2_split,
     nb_same_labels,
@@ -273,6 +274,13 @@ class _Track:
     chain_fail: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (G,) searches in vain
     q_zero: FloatArray = field(default_factory=lambda: np.zeros(0))  # (D,) the reference joint state
     no_skip: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (M,) all False (nb_observed)
+
+
+def _stack(parts: list[tuple[FloatArray, FloatArray]]) -> tuple[FloatArray, FloatArray]:
+    """The rows of every tracked subject, one after another: (positions (k, 3), sigmas (k,))."""
+    if len(parts) == 1:
+        return parts[0]  # one subject: its own arrays (fresh each frame), no copy
+    return np.concatenate([p for p, _ in parts]), np.concatenate([s for _, s in parts])
 
 
 def _base_sigma(skel: Skeleton, floor: float) -> FloatArray:
@@ -509,17 +517,14 @@ class Labeler:
             rows_m.append(free_m)
         amb1: dict[int, BoolArray] = {i: np.zeros(self.tracks[i].skel.n_markers, dtype=bool) for i in tracked}
         if tracked and n:
-            pred_rows = np.concatenate([preds[i][1][m] for i, m in zip(rows_s, rows_m, strict=True)])
-            sig_rows = np.concatenate(
-                [
-                    prediction_sigma(
-                        self._round1_base(self.tracks[i], m), np.minimum(self.tracks[i].miss[m], 10**4) * gap,
-                        sigma_pred_mm=cfg.sigma_pred_mm * rate_scale * gap,
-                        growth_mm=cfg.sigma_growth_mm * rate_scale, cap_mm=cfg.sigma_cap_mm,
-                    )
-                    for i, m in zip(rows_s, rows_m, strict=True)
-                ]
-            )
+            parts = [
+                nb_round1_rows(preds[i][1], m, t.base_sigma, t.any_vouched, t.vouched, t.resid_ms, cfg.sigma_tight_mm,
+                               t.miss, gap, cfg.sigma_pred_mm * rate_scale * gap, cfg.sigma_growth_mm * rate_scale,
+                               cfg.sigma_cap_mm)
+                for i, m in zip(rows_s, rows_m, strict=True)
+                for t in (self.tracks[i],)
+            ]
+            pred_rows, sig_rows = _stack(parts)
             a = assign(pred_rows, sig_rows, points, gate=cfg.gate_chi2, ratio=cfg.ambiguity_ratio, available=~claimed)
             o = 0
             for i, m in zip(rows_s, rows_m, strict=True):
@@ -564,12 +569,10 @@ class Labeler:
             rows_s.append(i)
             rows_m.append(redo)
         if tracked and n and sum(m.size for m in rows_m):
-            pred_rows = np.concatenate(
-                [np.asarray(fits1[i].model_markers)[m] for i, m in zip(rows_s, rows_m, strict=True)]
-            )
-            sig_rows = np.concatenate(
-                [self._round2_sigma(self.tracks[i], m) for i, m in zip(rows_s, rows_m, strict=True)]
-            )
+            pred_rows, sig_rows = _stack([
+                (np.asarray(fits1[i].model_markers)[m], self._round2_sigma(self.tracks[i], m))
+                for i, m in zip(rows_s, rows_m, strict=True)
+            ])
             a = assign(pred_rows, sig_rows, points, gate=cfg.gate_chi2, ratio=cfg.ambiguity_ratio, available=~claimed2)
             o = 0
             for i, m in zip(rows_s, rows_m, strict=True):
@@ -694,18 +697,6 @@ class Labeler:
         return LabelResult(subjects=results, claimed=claimed & valid, label_ns=max(total - solve_ns, 0), solve_ns=solve_ns)
 
     # -- helpers --------------------------------------------------------------------------
-    def _round1_base(self, t: _Track, m: IntArray) -> FloatArray:
-        """Round-1 noise sigma of markers m: the marker's own; for a marker a chain search placed
-        (``vouched``, until it is next unlabeled) widened by twice the part of its residual history
-        above the tight floor: a model marker 30 mm off its subject's marker keeps its label through
-        round 1 instead of being dropped and pulling its segment away. Not for every marker: a
-        wrong label's residual history would widen its own gate and keep it."""
-        if not t.any_vouched:
-            return t.base_sigma[m]
-        excess = np.where(t.vouched[m], np.maximum(t.resid_ms[m] - self.config.sigma_tight_mm**2, 0.0), 0.0)
-        out: FloatArray = np.sqrt(t.base_sigma[m] ** 2 + 4.0 * excess)
-        return out
-
     def _tight_sigma(self, t: _Track, m: IntArray) -> FloatArray:
         cfg = self.config
         return nb_tight_sigma(np.ascontiguousarray(m, dtype=np.int64), t.base_sigma, t.resid_ms, float(t.rms_ema),

@@ -486,6 +486,7 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
             _hist_quantile(m0, m1, "vststream_stage_latency_us", q, 'stage="fanout"') / 1000.0 for q in (0.5, 0.99)
         ],
         "inline_frames": int(d("vststream_frames_inline_total")),
+        "direct_frames": int(d("vststream_frames_direct_total")),
         "loop_lag_ms_p50_p99_bucket": [
             _hist_quantile(m0, m1, "vststream_loop_lag_us", q) / 1000.0 for q in (0.5, 0.99)
         ],

@@ -356,3 +356,90 @@ def test_the_daemon_gives_its_pipeline_the_configured_stale_threshold() -> None:
         return default.stale_after_us, set_.stale_after_us
 
     assert asyncio.run(both()) == (STALE_AFTER_US, 50_000)
+
+
+async def _udp_stream(mode: str, n: int, gap_s: float, lag_of: object = lambda i: 0,
+                      burst: range = range(0)) -> tuple[list[int], Registry, Pipeline]:
+    """``n`` VSTM datagrams over loopback into a real ``UdpSource``, ``gap_s`` apart (those in
+    ``burst`` sent back to back, as a socket buffer hands them over after a stall), frame i's
+    capture time ``lag_of(i)`` µs before it is sent: the frame numbers published, the metrics and
+    the pipeline."""
+    import socket
+
+    from vststream.sources.udp import UdpSource
+    from vststream.wire import vstm
+
+    out = Collect()
+    reg = Registry()
+    made: list[UdpSource] = []
+
+    def factory() -> UdpSource:
+        made.append(UdpSource(SourceUrl.parse("udp://127.0.0.1:0")))
+        return made[-1]
+
+    pipe = Pipeline(
+        sources=[SourceSlot(url="udp://127.0.0.1:0", factory=factory)],
+        routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))], publishers=[out], metrics=reg,
+        restart_sources=False, processing=mode,
+    )
+    await pipe.open_sources()
+    assert made[0].bound is not None
+    port = made[0].bound[1]
+    pts = np.zeros((3, 3))
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+        async with asyncio.TaskGroup() as tg:
+            tasks = pipe.start(tg)
+            await asyncio.sleep(0.05)
+            for i in range(n):
+                if i not in burst or i == burst.start:
+                    await asyncio.sleep(gap_s)
+                tx.sendto(vstm.encode(pts, frame=i, t_capture_us=now_us() - lag_of(i)), ("127.0.0.1", port))  # type: ignore[operator]
+            await asyncio.sleep(0.2)
+            pipe.stop_sources()
+            await asyncio.wait(tasks, timeout=2)
+    await pipe.close_sources()
+    pipe.shutdown_executors()
+    return [f.frame for f in out.frames], reg, pipe
+
+
+async def test_udp_frames_are_processed_in_the_receive_callback_in_order() -> None:
+    """With nothing in flight, a datagram's frame is labeled and published from the source's
+    receive callback (no channel hand-overs); every frame, in order, with its stages stamped."""
+    got, reg, pipe = await _udp_stream("inline", 60, 0.003)
+    assert got == list(range(60))
+    assert pipe.frames_direct == 60 and reg.get("vststream_frames_direct_total") == 60
+    assert reg.get("vststream_frames_inline_total") == 60
+    assert reg.get("vststream_frames_in_total", source="udp://127.0.0.1:0") == 60
+    # "auto" starts in the worker (a boot would be slow) and comes to the loop after a cheap frame
+    got, reg, pipe = await _udp_stream("auto", 60, 0.003)
+    assert got == list(range(60))
+    assert 55 <= pipe.frames_direct < 60
+    # a worker-only route never runs a frame in the callback
+    got, reg, pipe = await _udp_stream("thread", 30, 0.003)
+    assert got == list(range(30)) and pipe.frames_direct == 0
+
+
+async def test_udp_backlog_is_drained_as_before_each_frame_judged_stale_once() -> None:
+    """Frames 20..29 arrive at once, 100 ms late: the first is found stale in the callback and
+    queued, the rest wait in the socket and the channel; each with a newer one behind it is
+    dropped, 29 is processed, and no frame's staleness is judged twice."""
+    from collections import Counter
+
+    judged: Counter[int] = Counter()
+    orig = Pipeline._stale
+
+    def counting(self: Pipeline, r_i: int, frame: MarkerFrame) -> bool:
+        judged[frame.frame] += 1
+        return orig(self, r_i, frame)
+
+    for mode in ("inline", "auto"):
+        judged.clear()
+        Pipeline._stale = counting  # type: ignore[method-assign]
+        try:
+            got, reg, pipe = await _udp_stream(mode, 40, 0.003, lambda i: 100_000 if 20 <= i < 30 else 0, range(20, 30))
+        finally:
+            Pipeline._stale = orig  # type: ignore[method-assign]
+        assert set(got) == set(range(40)) - set(range(20, 29)), mode
+        assert reg.get("vststream_stale_dropped_total") == 9, mode
+        assert max(judged.values()) == 1, (mode, judged)
+        assert pipe.frames_direct >= 25, mode  # the fresh frames before and after the burst

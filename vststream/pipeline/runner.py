@@ -16,6 +16,12 @@ always in the worker (used for a child process, whose round trip must never bloc
 the two thread wake-ups and the GIL hand-overs (a thread competing with the loop for the GIL cut
 1 000 Hz to ~6 000 of 10 000 frames processed, with the daemon not even CPU-bound).
 
+A source that gets its frames in an event-loop callback (UDP) hands each one straight to the
+pipeline (``Source.push``) when nothing is in flight and the route runs frames on the loop: the
+frame is labeled, solved and published from that callback, without the two channel hand-overs
+(each a task wake-up, dearest after the loop slept). Otherwise, and for a stale frame, it takes
+the channels as every other source's frames do.
+
 Sources are opened through factories so a source that fails or ends can be reopened with a capped
 backoff (the one reconnect loop of the daemon). Frames from several sources are either merged by
 capture time into one frame for one processor (``Route`` with several sources) or routed one
@@ -178,6 +184,8 @@ def declare_metrics(reg: Registry) -> None:
     reg.declare("vststream_frames_processed_total", "counter", "Frames labeled and solved.")
     reg.declare("vststream_frames_inline_total", "counter",
                 "Frames labeled and solved on the event loop rather than in the worker thread.")
+    reg.declare("vststream_frames_direct_total", "counter",
+                "Of those, frames labeled in the source's receive callback, not through the channels.")
     reg.declare("vststream_frames_out_total", "counter", "Pose frames handed to the publishers.")
     reg.declare("vststream_dropped_total", "counter", "Frames dropped because a stage fell behind, per stage.")
     reg.declare("vststream_stale_dropped_total", "counter",
@@ -247,6 +255,16 @@ class Pipeline:
         self._stopping = asyncio.Event()
         self._readers: list[asyncio.Task[None]] = []
         self._awaiting_frame = [False] * len(self.slots)
+        #: per route: its processing loop waits on an empty channel with no frame in hand, and the
+        #: callables with which a source's callback may run a frame there at once (``_direct``):
+        #: whether a frame would run on the loop now, and running it
+        self._idle = [False] * len(self.routes)
+        self._direct_ok: list[Callable[[], bool] | None] = [None] * len(self.routes)
+        self._direct_run: list[Callable[[MarkerFrame], object] | None] = [None] * len(self.routes)
+        #: per route, a frame ``_direct`` found stale and queued: ``_skip_stale`` does not judge it again
+        self._judged_stale: list[MarkerFrame | None] = [None] * len(self.routes)
+        #: frames labeled in the source's callback, not through the channels (``_direct``)
+        self.frames_direct = 0
         declare_metrics(metrics)
         self._stage_hists: dict[str, Histogram] = {}
         #: per route, the smallest (wall clock − capture time) seen, drifting up slowly (µs)
@@ -280,7 +298,7 @@ class Pipeline:
 
     async def open_sources(self) -> None:
         """Open every source once; a source that cannot be opened at start is a user error."""
-        for slot in self.slots:
+        for idx, slot in enumerate(self.slots):
             src = slot.factory()
             try:
                 await src.__aenter__()
@@ -289,6 +307,7 @@ class Pipeline:
             except OSError as exc:
                 raise SourceError(f"source {slot.url}: cannot open: {exc}") from exc
             slot.source = src
+            self._install_push(idx, src)
 
     def start(self, tg: asyncio.TaskGroup) -> list[asyncio.Task[None]]:
         self._readers = [tg.create_task(self._read_source(i), name=f"source:{s.url}") for i, s in enumerate(self.slots)]
@@ -329,6 +348,7 @@ class Pipeline:
                     backoff = min(backoff * 2, BACKOFF_MAX_S)
                     continue
                 slot.source = src
+                self._install_push(idx, src)
                 slot.corrupt_seen = {}
                 slot.restarts += 1
                 self.metrics.inc("vststream_source_restarts_total", source=slot.url)
@@ -361,6 +381,7 @@ class Pipeline:
                 log.exception("source %s raised; reopening it", slot.url)
             if ended:
                 log.info("source %s ended", slot.url)
+            src.push = None
             try:
                 await src.aclose()
             except Exception:
@@ -376,12 +397,43 @@ class Pipeline:
         with contextlib.suppress(TimeoutError):
             await asyncio.wait_for(self._stopping.wait(), timeout=seconds)
 
-    def _on_frame(self, idx: int, frame: MarkerFrame) -> None:
+    def _install_push(self, idx: int, src: Source) -> None:
+        """Let the source hand its frames to ``_direct`` when its route processes on the loop."""
+        r_i = self._route_of.get(idx)
+        if r_i is not None and len(self.routes[r_i].sources) == 1 and self.processing in ("auto", "inline"):
+            src.push = lambda frame: self._direct(idx, r_i, frame)
+
+    def _direct(self, idx: int, r_i: int, frame: MarkerFrame) -> bool:
+        """A frame straight from the source's callback (``Source.push``): when nothing is in flight
+        (the reader waits for its next frame, the route's loop for its next one, the channel is
+        empty) and the route would run it on the loop, it is labeled, solved and published here,
+        saving the two task wake-ups of the channels (~35 µs of ``ingest`` at 240 Hz after an idle
+        gap). A stale frame is queued for the processing loop, which looks for a newer one first.
+        False: the source queues the frame as usual."""
+        ok = self._direct_ok[r_i]
+        run = self._direct_run[r_i]
+        ch = self._channels[r_i]
+        if (ok is None or run is None or not self._awaiting_frame[idx] or not self._idle[r_i] or len(ch)
+                or ch.closed or self._stopping.is_set() or not ok()):
+            return False
+        self._count_frame(idx, frame)
+        if self._stale(r_i, frame):
+            self._judged_stale[r_i] = frame
+            ch.put(frame)  # the channel is empty: nothing is dropped
+            return True
+        self.frames_direct += 1
+        run(frame)
+        return True
+
+    def _count_frame(self, idx: int, frame: MarkerFrame) -> None:
         slot = self.slots[idx]
         slot.frames += 1
         self.last_frame_monotonic = time.monotonic()
         for tap in self.raw_taps:
             tap(frame)
+
+    def _on_frame(self, idx: int, frame: MarkerFrame) -> None:
+        self._count_frame(idx, frame)
         r_i = self._route_of.get(idx)
         if r_i is None:
             return
@@ -408,7 +460,9 @@ class Pipeline:
         """True when ``frame`` is stale and a newer one is there to take its place (the frame is
         then dropped, counted). A stale frame that is the newest there is gets processed: the loop
         runs a few times first, so frames waiting in the socket show up."""
-        if not self._stale(r_i, frame):
+        if self._judged_stale[r_i] is frame:
+            self._judged_stale[r_i] = None  # found stale by _direct when it arrived
+        elif not self._stale(r_i, frame):
             return False
         for _ in range(STALE_LOOK_AHEAD_LOOPS):
             if len(ch):
@@ -451,11 +505,16 @@ class Pipeline:
         sockets between two frames."""
         ch = self._channels[r_i]
         proc = self.routes[r_i].processor
+        self._direct_ok[r_i] = lambda: True
+        self._direct_run[r_i] = lambda frame: self._run_inline(proc, frame)
         while True:
             try:
+                self._idle[r_i] = True
                 frame = await ch.get()
             except ChannelClosed:
                 return
+            finally:
+                self._idle[r_i] = False
             if await self._skip_stale(r_i, frame, ch):
                 continue
             self._run_inline(proc, frame)
@@ -521,11 +580,21 @@ class Pipeline:
                 await asyncio.sleep(0)  # let the sockets run before the next frame
             return True
 
+        def run_direct(frame: MarkerFrame) -> None:
+            nonlocal inline
+            cost = self._run_inline(proc, frame)
+            if cost is not None and cost > budget:
+                inline = False
+
         def send_next(t_start: int, t_end: int) -> bool:
             nonlocal inline
             if auto:
                 inline = t_end - t_start <= budget
             return not inline
+
+        if auto:
+            self._direct_ok[r_i] = lambda: inline and not lock.locked()
+            self._direct_run[r_i] = run_direct
 
         await self._pipelined(r_i, submit, ran_inline, send_next)
 
@@ -564,9 +633,12 @@ class Pipeline:
             while True:
                 if pending is None:
                     try:
+                        self._idle[r_i] = True
                         frame = await ch.get()
                     except ChannelClosed:
                         return
+                    finally:
+                        self._idle[r_i] = False
                     if await self._skip_stale(r_i, frame, ch):
                         continue
                     if await handled(frame):
@@ -664,6 +736,7 @@ class Pipeline:
         m = self.metrics
         m.set("vststream_frames_processed_total", self.frames_processed)
         m.set("vststream_frames_inline_total", self.frames_inline)
+        m.set("vststream_frames_direct_total", self.frames_direct)
         m.set("vststream_frames_out_total", self.frames_out)
         m.set("vststream_dropped_total", self.dropped_process, stage="process")
         m.set("vststream_stale_dropped_total", self.dropped_stale)

@@ -211,6 +211,19 @@ class Source(ABC):
         self.counters = SourceCounters()
         self._closed = False
         self._opened = False
+        #: Set by the pipeline while the source is open: a source that gets its frames in an
+        #: event-loop callback (UDP) offers each one to it (``_offer``) when none is queued; True
+        #: means the pipeline took the frame, and ``read`` never returns it.
+        self.push: Callable[[MarkerFrame], bool] | None = None
+
+    def _offer(self, frame: MarkerFrame) -> bool:
+        """Hand ``frame`` to ``push``; False: queue it as usual. Call it only with nothing queued
+        (the frames stay in order)."""
+        push = self.push
+        if push is None or not push(frame):
+            return False
+        self.counters.frames += 1
+        return True
 
     @classmethod
     def from_url(cls, url: SourceUrl) -> Self:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -358,8 +359,8 @@ def test_the_daemon_gives_its_pipeline_the_configured_stale_threshold() -> None:
     assert asyncio.run(both()) == (STALE_AFTER_US, 50_000)
 
 
-async def _udp_stream(mode: str, n: int, gap_s: float, lag_of: object = lambda i: 0,
-                      burst: range = range(0)) -> tuple[list[int], Registry, Pipeline]:
+async def _udp_stream(mode: str, n: int, gap_s: float, lag_of: object = lambda i: 0, burst: range = range(0),
+                      raw_taps: tuple[Callable[[MarkerFrame], None], ...] = ()) -> tuple[list[int], Registry, Pipeline]:
     """``n`` VSTM datagrams over loopback into a real ``UdpSource``, ``gap_s`` apart (those in
     ``burst`` sent back to back, as a socket buffer hands them over after a stall), frame i's
     capture time ``lag_of(i)`` µs before it is sent: the frame numbers published, the metrics and
@@ -380,7 +381,7 @@ async def _udp_stream(mode: str, n: int, gap_s: float, lag_of: object = lambda i
     pipe = Pipeline(
         sources=[SourceSlot(url="udp://127.0.0.1:0", factory=factory)],
         routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))], publishers=[out], metrics=reg,
-        restart_sources=False, processing=mode,
+        restart_sources=False, processing=mode, raw_taps=raw_taps,
     )
     await pipe.open_sources()
     assert made[0].bound is not None
@@ -443,3 +444,27 @@ async def test_udp_backlog_is_drained_as_before_each_frame_judged_stale_once() -
         assert reg.get("vststream_stale_dropped_total") == 9, mode
         assert max(judged.values()) == 1, (mode, judged)
         assert pipe.frames_direct >= 25, mode  # the fresh frames before and after the burst
+
+
+async def test_a_failing_raw_tap_costs_no_frame_on_either_path() -> None:
+    """A raw tap that raises (a recording that cannot write) is logged and counted; the frame is
+    still processed, through the channels (a list source) and from the UDP callback alike."""
+    calls: list[int] = []
+
+    def bad_tap(frame: MarkerFrame) -> None:
+        calls.append(frame.frame)
+        raise OSError("disk full")
+
+    out = Collect()
+    pipe = Pipeline(
+        sources=[SourceSlot(url="list://a", factory=lambda: ListSource(_frames(20), gap_s=0.002))],
+        routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))], publishers=[out], metrics=Registry(),
+        restart_sources=False, raw_taps=[bad_tap],
+    )
+    await _run(pipe, 0.5)
+    assert [f.frame for f in out.frames] == list(range(20)) and pipe.tap_errors == 20
+    assert pipe.slots[0].restarts == 0  # the source was not reopened
+    calls.clear()
+    got, _reg, pipe = await _udp_stream("inline", 30, 0.003, raw_taps=(bad_tap,))
+    assert got == list(range(30)) and pipe.frames_direct == 30
+    assert calls == list(range(30)) and pipe.tap_errors == 30

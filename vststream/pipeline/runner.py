@@ -265,6 +265,8 @@ class Pipeline:
         self._judged_stale: list[MarkerFrame | None] = [None] * len(self.routes)
         #: frames labeled in the source's callback, not through the channels (``_direct``)
         self.frames_direct = 0
+        #: exceptions raised by the raw taps (logged, the frame goes on)
+        self.tap_errors = 0
         declare_metrics(metrics)
         self._stage_hists: dict[str, Histogram] = {}
         #: per route, the smallest (wall clock − capture time) seen, drifting up slowly (µs)
@@ -430,7 +432,13 @@ class Pipeline:
         slot.frames += 1
         self.last_frame_monotonic = time.monotonic()
         for tap in self.raw_taps:
-            tap(frame)
+            try:
+                tap(frame)
+            except Exception:  # a failing tap (the raw recording) costs neither the frame nor the source
+                self.tap_errors += 1
+                if self.tap_errors <= 5 or self.tap_errors % 1000 == 0:
+                    log.exception("raw tap failed on frame %d from %s (%d failures so far)", frame.frame,
+                                  frame.source_id, self.tap_errors)
 
     def _on_frame(self, idx: int, frame: MarkerFrame) -> None:
         self._count_frame(idx, frame)

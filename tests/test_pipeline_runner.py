@@ -359,7 +359,7 @@ def test_the_daemon_gives_its_pipeline_the_configured_stale_threshold() -> None:
     assert asyncio.run(both()) == (STALE_AFTER_US, 50_000)
 
 
-async def _udp_stream(mode: str, n: int, gap_s: float, lag_of: object = lambda i: 0, burst: range = range(0),
+async def _udp_stream(mode: str, n: int, gap_s: float, lag_of: Callable[[int], int] = lambda i: 0, burst: range = range(0),
                       raw_taps: tuple[Callable[[MarkerFrame], None], ...] = ()) -> tuple[list[int], Registry, Pipeline]:
     """``n`` VSTM datagrams over loopback into a real ``UdpSource``, ``gap_s`` apart (those in
     ``burst`` sent back to back, as a socket buffer hands them over after a stall), frame i's
@@ -394,7 +394,7 @@ async def _udp_stream(mode: str, n: int, gap_s: float, lag_of: object = lambda i
             for i in range(n):
                 if i not in burst or i == burst.start:
                     await asyncio.sleep(gap_s)
-                tx.sendto(vstm.encode(pts, frame=i, t_capture_us=now_us() - lag_of(i)), ("127.0.0.1", port))  # type: ignore[operator]
+                tx.sendto(vstm.encode(pts, frame=i, t_capture_us=now_us() - lag_of(i)), ("127.0.0.1", port))
             await asyncio.sleep(0.2)
             pipe.stop_sources()
             await asyncio.wait(tasks, timeout=2)

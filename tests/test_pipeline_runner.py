@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 
 import numpy as np
 
@@ -74,10 +74,13 @@ def _frames(n: int, src: str = "a", t0: int = 1_000_000) -> list[MarkerFrame]:
     ]
 
 
-async def _run(pipe: Pipeline, until: float) -> None:
+async def _run(pipe: Pipeline, until: float, during: Callable[[], Awaitable[None]] | None = None) -> None:
+    """Run the pipeline: ``during()`` (if given), then ``until`` seconds, then stop it."""
     await pipe.open_sources()
     async with asyncio.TaskGroup() as tg:
         tasks = pipe.start(tg)
+        if during is not None:
+            await during()
         await asyncio.sleep(until)
         pipe.stop_sources()
         await asyncio.wait(tasks, timeout=2)
@@ -383,23 +386,19 @@ async def _udp_stream(mode: str, n: int, gap_s: float, lag_of: Callable[[int], i
         routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))], publishers=[out], metrics=reg,
         restart_sources=False, processing=mode, raw_taps=raw_taps,
     )
-    await pipe.open_sources()
-    assert made[0].bound is not None
-    port = made[0].bound[1]
     pts = np.zeros((3, 3))
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
-        async with asyncio.TaskGroup() as tg:
-            tasks = pipe.start(tg)
-            await asyncio.sleep(0.05)
+
+    async def send() -> None:
+        assert made[0].bound is not None
+        port = made[0].bound[1]
+        await asyncio.sleep(0.05)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
             for i in range(n):
                 if i not in burst or i == burst.start:
                     await asyncio.sleep(gap_s)
                 tx.sendto(vstm.encode(pts, frame=i, t_capture_us=now_us() - lag_of(i)), ("127.0.0.1", port))
-            await asyncio.sleep(0.2)
-            pipe.stop_sources()
-            await asyncio.wait(tasks, timeout=2)
-    await pipe.close_sources()
-    pipe.shutdown_executors()
+
+    await _run(pipe, 0.2, during=send)
     return [f.frame for f in out.frames], reg, pipe
 
 

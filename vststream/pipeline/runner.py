@@ -255,12 +255,11 @@ class Pipeline:
         self._stopping = asyncio.Event()
         self._readers: list[asyncio.Task[None]] = []
         self._awaiting_frame = [False] * len(self.slots)
-        #: per route: its processing loop waits on an empty channel with no frame in hand, and the
-        #: callables with which a source's callback may run a frame there at once (``_direct``):
-        #: whether a frame would run on the loop now, and running it
+        #: per route: its processing loop waits on an empty channel with no frame in hand; and, set
+        #: by that loop when it runs frames on the event loop, whether it would run one there now
+        #: and running it (``_direct`` uses both)
         self._idle = [False] * len(self.routes)
-        self._direct_ok: list[Callable[[], bool] | None] = [None] * len(self.routes)
-        self._direct_run: list[Callable[[MarkerFrame], object] | None] = [None] * len(self.routes)
+        self._on_loop: list[tuple[Callable[[], bool], Callable[[MarkerFrame], object]] | None] = [None] * len(self.routes)
         #: per route, a frame ``_direct`` found stale and queued: ``_skip_stale`` does not judge it again
         self._judged_stale: list[MarkerFrame | None] = [None] * len(self.routes)
         #: frames labeled in the source's callback, not through the channels (``_direct``)
@@ -412,11 +411,10 @@ class Pipeline:
         saving the two task wake-ups of the channels (~35 µs of ``ingest`` at 240 Hz after an idle
         gap). A stale frame is queued for the processing loop, which looks for a newer one first.
         False: the source queues the frame as usual."""
-        ok = self._direct_ok[r_i]
-        run = self._direct_run[r_i]
+        on_loop = self._on_loop[r_i]
         ch = self._channels[r_i]
-        if (ok is None or run is None or not self._awaiting_frame[idx] or not self._idle[r_i] or len(ch)
-                or ch.closed or self._stopping.is_set() or not ok()):
+        if (on_loop is None or not self._awaiting_frame[idx] or not self._idle[r_i] or len(ch) or ch.closed
+                or self._stopping.is_set() or not on_loop[0]()):
             return False
         self._count_frame(idx, frame)
         if self._stale(r_i, frame):
@@ -424,7 +422,7 @@ class Pipeline:
             ch.put(frame)  # the channel is empty: nothing is dropped
             return True
         self.frames_direct += 1
-        run(frame)
+        on_loop[1](frame)
         return True
 
     def _count_frame(self, idx: int, frame: MarkerFrame) -> None:
@@ -513,8 +511,7 @@ class Pipeline:
         sockets between two frames."""
         ch = self._channels[r_i]
         proc = self.routes[r_i].processor
-        self._direct_ok[r_i] = lambda: True
-        self._direct_run[r_i] = lambda frame: self._run_inline(proc, frame)
+        self._on_loop[r_i] = (lambda: True, lambda frame: self._run_inline(proc, frame))
         while True:
             try:
                 self._idle[r_i] = True
@@ -575,24 +572,23 @@ class Pipeline:
             fut.add_done_callback(self._worker_done)
             return fut
 
-        async def ran_inline(frame: MarkerFrame) -> bool:
-            nonlocal inline
-            if not inline or lock.locked():
-                return False
-            cost = self._run_inline(proc, frame)
-            if cost is None:
-                return True
-            if cost > budget:
-                inline = False
-            if len(ch):
-                await asyncio.sleep(0)  # let the sockets run before the next frame
-            return True
+        def on_loop() -> bool:
+            return inline and not lock.locked()
 
-        def run_direct(frame: MarkerFrame) -> None:
+        def run_on_loop(frame: MarkerFrame) -> int | None:
+            """Run ``frame`` on the loop; one that costs more than the budget sends the next to the worker."""
             nonlocal inline
             cost = self._run_inline(proc, frame)
             if cost is not None and cost > budget:
                 inline = False
+            return cost
+
+        async def ran_inline(frame: MarkerFrame) -> bool:
+            if not on_loop():
+                return False
+            if run_on_loop(frame) is not None and len(ch):
+                await asyncio.sleep(0)  # let the sockets run before the next frame
+            return True
 
         def send_next(t_start: int, t_end: int) -> bool:
             nonlocal inline
@@ -601,8 +597,7 @@ class Pipeline:
             return not inline
 
         if auto:
-            self._direct_ok[r_i] = lambda: inline and not lock.locked()
-            self._direct_run[r_i] = run_direct
+            self._on_loop[r_i] = (on_loop, run_on_loop)
 
         await self._pipelined(r_i, submit, ran_inline, send_next)
 

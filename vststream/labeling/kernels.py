@@ -16,10 +16,12 @@ For ``labeler.py`` (one compiled call instead of 5–20 small numpy calls each):
 - ``nb_rigid_consistency``: ``Labeler._rigid_consistency`` (``rigid_consistency_numpy``).
 - ``nb_rigid_check``: ``Labeler._rigid_check`` (``rigid_check_numpy``).
 - ``nb_valid_points`` / ``nb_observed``: the point validity test and the solver's observation
-  of ``Labeler.step``; ``nb_round1_free``, ``nb_round2_split``, ``nb_same_labels`` and
-  ``nb_bad_residuals``, ``nb_round1_rows`` (``round1_rows_numpy``), ``nb_reacquired``, ``nb_reject_limit`` and ``nb_any`` its per-frame mask tests (each replaces one to five numpy calls of a few
-  µs on 40 markers), ``nb_all_finite`` the finiteness test of ``Labeler._update_state`` and
-  ``nb_finite_rows`` that of ``FrameProcessor.process``.
+  of ``Labeler.step``.
+- ``nb_round1_free``, ``nb_round1_rows`` (``round1_rows_numpy``), ``nb_round2_split``,
+  ``nb_reacquired``, ``nb_same_labels``, ``nb_reject_limit``, ``nb_bad_residuals`` and ``nb_any``:
+  the per-frame mask tests and row building of ``Labeler.step``, each in place of one to five
+  numpy calls of a few µs on 40 markers; ``nb_all_finite`` the finiteness test of
+  ``Labeler._update_state``, ``nb_finite_rows`` that of ``FrameProcessor.process``.
 - ``nb_pose_markers``: the marker figures of ``FrameProcessor._subject_pose`` (``pose_markers_numpy``).
 - ``nb_tight_sigma`` / ``nb_round2_sigma``: ``Labeler._tight_sigma`` / ``_round2_sigma``.
 - ``nb_group_selection`` / ``nb_lone_labels``: the groups ``Labeler._search_lost_segments`` looks

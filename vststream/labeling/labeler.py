@@ -517,13 +517,13 @@ class Labeler:
             rows_m.append(free_m)
         amb1: dict[int, BoolArray] = {i: np.zeros(self.tracks[i].skel.n_markers, dtype=bool) for i in tracked}
         if tracked and n:
-            parts = [
-                nb_round1_rows(preds[i][1], m, t.base_sigma, t.any_vouched, t.vouched, t.resid_ms, cfg.sigma_tight_mm,
-                               t.miss, gap, cfg.sigma_pred_mm * rate_scale * gap, cfg.sigma_growth_mm * rate_scale,
-                               cfg.sigma_cap_mm)
-                for i, m in zip(rows_s, rows_m, strict=True)
-                for t in (self.tracks[i],)
-            ]
+            parts = []
+            for i, m in zip(rows_s, rows_m, strict=True):
+                t = self.tracks[i]
+                parts.append(nb_round1_rows(
+                    preds[i][1], m, t.base_sigma, t.any_vouched, t.vouched, t.resid_ms, cfg.sigma_tight_mm, t.miss,
+                    gap, cfg.sigma_pred_mm * rate_scale * gap, cfg.sigma_growth_mm * rate_scale, cfg.sigma_cap_mm,
+                ))
             pred_rows, sig_rows = _stack(parts)
             a = assign(pred_rows, sig_rows, points, gate=cfg.gate_chi2, ratio=cfg.ambiguity_ratio, available=~claimed)
             o = 0
@@ -1113,19 +1113,18 @@ class Labeler:
         q = np.asarray(fit.q, dtype=np.float64)
         x = np.asarray(fit.model_markers, dtype=np.float64)
         if nb_all_finite(q, x):
-            doubt = t.pose_doubt
-            if nb_any(doubt):
-                doubt = doubt & ~(np.bincount(t.skel.marker_segment[lab >= 0], minlength=t.skel.n_segments) > 0)
-            if nb_any(doubt):
-                # a segment fitted to a wrong label (a finger on a wrist marker's point) holds a pose
-                # far from its markers; the reference pose is the better guess for its re-acquisition
-                from vststream.kinematics.forward import forward
+            if nb_any(t.pose_doubt):  # usually none: then nothing to clear either
+                doubt = t.pose_doubt & ~(np.bincount(t.skel.marker_segment[lab >= 0], minlength=t.skel.n_segments) > 0)
+                if nb_any(doubt):
+                    # a segment fitted to a wrong label (a finger on a wrist marker's point) holds a pose
+                    # far from its markers; the reference pose is the better guess for its re-acquisition
+                    from vststream.kinematics.forward import forward
 
-                dofs = doubt[t.dof_segment]
-                q = q.copy()
-                q[dofs] = t.q_zero[dofs]
-                x = np.asarray(forward(t.skel, q).markers[0], dtype=np.float64)
-            t.pose_doubt[:] = False
+                    dofs = doubt[t.dof_segment]
+                    q = q.copy()
+                    q[dofs] = t.q_zero[dofs]
+                    x = np.asarray(forward(t.skel, q).markers[0], dtype=np.float64)
+                t.pose_doubt[:] = False
             if t.jumped:
                 # a chain search moved a limb in one frame: that is no velocity to extrapolate
                 t.predictor.reset(q, x)

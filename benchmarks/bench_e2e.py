@@ -64,6 +64,8 @@ TOTAL_RE = re.compile(rb'"total":(\d+)')
 PUB_RE = re.compile(rb'"t_publish_us":(\d+)')
 CAP_RE = re.compile(rb'"t_capture_us":(\d+)')
 LAT_RE = re.compile(rb'"latency_us":(\{[^}]*\})')
+#: the bytes of a message the clients read: every field above comes before ``subjects``
+HEAD = 400
 
 
 # ------------------------------------------------------------------------------------------------
@@ -78,7 +80,7 @@ def _probe_client(stall: bool, n_clients: int) -> int:
 def _parse(data: bytes) -> tuple[int, int, int, int]:
     """Frame number, latency_us.total, t_publish_us, t_capture_us of a frame message (-1 = absent;
     frame -1: not a frame message)."""
-    head = data[:400]
+    head = data[:HEAD]
     m = FRAME_RE.search(head)
     if m is None or not head.startswith(b'{"type":"frame"'):
         return (-1, -1, -1, -1)
@@ -86,11 +88,20 @@ def _parse(data: bytes) -> tuple[int, int, int, int]:
     return (int(m.group(1)), int(t.group(1)) if t else -1, int(p.group(1)) if p else -1, int(c.group(1)) if c else -1)
 
 
-class _RawClient(asyncio.Protocol):
-    """A minimal RFC 6455 client: handshake, unmasked server frames, answers ping and close."""
+class _RawClient(asyncio.BufferedProtocol):
+    """A minimal RFC 6455 client: handshake, unmasked server frames, answers ping and close.
+
+    The kernel copies each read into one buffer kept for the connection (``BufferedProtocol``:
+    ``recv_into``), and a message's handler gets only its first ``HEAD`` bytes, which hold every
+    field the benchmark reads. With ``asyncio.Protocol`` every read allocated a new 256 KiB
+    ``bytes`` and each message was copied twice more: at 200 clients x 240 Hz that made this
+    process about as busy as the daemon it measures, on the same two cores.
+    """
 
     def __init__(self, on_message: object, done: asyncio.Future[None]) -> None:
-        self.buf = bytearray()
+        self.mem = bytearray(1 << 18)
+        self.start = 0  # first unparsed byte
+        self.end = 0  # end of the bytes received
         self.handshaken = False
         self.on_message = on_message
         self.done = done
@@ -100,48 +111,62 @@ class _RawClient(asyncio.Protocol):
         assert isinstance(transport, asyncio.Transport)
         self.transport = transport
 
-    def data_received(self, data: bytes) -> None:
-        self.buf += data
+    def get_buffer(self, sizehint: int) -> memoryview:
+        free = len(self.mem) - self.end
+        if free < 65536:
+            pending = self.end - self.start
+            if self.start and pending + 65536 <= len(self.mem):
+                self.mem[:pending] = self.mem[self.start : self.end]  # move the partial message to the front
+            else:
+                self.mem = self.mem[self.start : self.end] + bytearray(max(len(self.mem), pending + 65536))
+            self.start, self.end = 0, pending
+        return memoryview(self.mem)[self.end :]
+
+    def buffer_updated(self, nbytes: int) -> None:
+        self.end += nbytes
+        buf = self.mem
         if not self.handshaken:
-            end = self.buf.find(b"\r\n\r\n")
+            end = buf.find(b"\r\n\r\n", self.start, self.end)
             if end < 0:
                 return
-            if not self.buf.startswith(b"HTTP/1.1 101"):
+            if not buf.startswith(b"HTTP/1.1 101", self.start):
                 self.transport.close()  # type: ignore[union-attr]
                 return
-            del self.buf[: end + 4]
+            self.start = end + 4
             self.handshaken = True
-        buf = self.buf
-        off = 0
+        off, stop = self.start, self.end
         while True:
-            if len(buf) - off < 2:
+            if stop - off < 2:
                 break
             b0, b1 = buf[off], buf[off + 1]
             ln = b1 & 0x7F
             hdr = 2
             if ln == 126:
-                if len(buf) - off < 4:
+                if stop - off < 4:
                     break
                 ln = struct.unpack_from("!H", buf, off + 2)[0]
                 hdr = 4
             elif ln == 127:
-                if len(buf) - off < 10:
+                if stop - off < 10:
                     break
                 ln = struct.unpack_from("!Q", buf, off + 2)[0]
                 hdr = 10
-            if len(buf) - off < hdr + ln:
+            if stop - off < hdr + ln:
                 break
-            payload = bytes(buf[off + hdr : off + hdr + ln])
-            off += hdr + ln
+            p0 = off + hdr
+            off = p0 + ln
             op = b0 & 0x0F
             if op in (1, 2):
-                self.on_message(payload)  # type: ignore[operator]
+                self.on_message(bytes(buf[p0 : p0 + min(ln, HEAD)]))  # type: ignore[operator]
             elif op == 9:
-                self._send(0xA, payload)
+                self._send(0xA, bytes(buf[p0:off]))
             elif op == 8:
-                self._send(0x8, payload[:2])
+                self._send(0x8, bytes(buf[p0 : p0 + 2]))
                 self.transport.close()  # type: ignore[union-attr]
-        del buf[:off]
+        if off == stop:
+            self.start = self.end = 0
+        else:
+            self.start = off
 
     def _send(self, op: int, payload: bytes) -> None:
         mask = os.urandom(4)
@@ -170,7 +195,7 @@ async def _client_main(args: argparse.Namespace) -> None:
     seen: dict[bytes, tuple[int, int, int, int]] = {}
 
     def handler(i: int, stall: bool) -> object:
-        def on_message(data: bytes) -> None:
+        def on_message(data: bytes) -> None:  # data: the message's first HEAD bytes
             t_rx = time.time_ns() // 1000
             # every client of a scenario gets the same bytes for a frame: parse them once
             parsed = seen.get(data)
@@ -187,7 +212,7 @@ async def _client_main(args: argparse.Namespace) -> None:
             e2e[i].append(t_rx - pub if pub >= 0 else -1)
             cap[i].append(pub - capture if pub >= 0 and capture >= 0 else -1)
             if i == probe:
-                lat = LAT_RE.search(data[:400])
+                lat = LAT_RE.search(data)
                 if lat:
                     stages.append((fr, json.loads(lat.group(1))))
             if stall and len(frames[i]) == stall_after:
@@ -223,7 +248,7 @@ async def _client_main(args: argparse.Namespace) -> None:
                 on_message = handler(i, i == 0 and stall_after > 0)
                 try:
                     async for msg in ws:  # type: ignore[attr-defined]
-                        on_message(msg if isinstance(msg, bytes) else msg.encode())
+                        on_message((msg if isinstance(msg, bytes) else msg.encode())[:HEAD])
                 except Exception:
                     pass
 
@@ -241,7 +266,7 @@ async def _client_main(args: argparse.Namespace) -> None:
     np.savez(args.result_file, counts=np.array(counts, dtype=np.int64),
              **{k: np.concatenate([np.frombuffer(a, dtype=np.int64) for a in v]) if n else np.zeros(0, np.int64)
                 for k, v in (("frames", frames), ("totals", totals), ("e2e", e2e), ("cap", cap))})
-    out = {"stages": stages, "cpu": time.process_time()}
+    out = {"stages": stages}
     sys.stdout.write("RESULT " + json.dumps(out) + "\n")
     sys.stdout.flush()
 
@@ -261,6 +286,15 @@ def _rss_mb(pid: int) -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     return float("nan")
+
+
+def _preempted(pid: int) -> int:
+    """How often the daemon's main thread (the event loop) lost its CPU while it could run:
+    ``nonvoluntary_ctxt_switches`` (another task was woken onto its core and preempted it)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("nonvoluntary_ctxt_switches:"):
+            return int(line.split()[1])
+    return -1
 
 
 def _cpu_s(pid: int) -> float:
@@ -384,6 +418,7 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
                 break
             time.sleep(0.02)
         rss0, cpu0, t0 = _rss_mb(daemon.pid), _cpu_s(daemon.pid), time.monotonic()
+        ccpu0, pre0 = _cpu_s(clients.pid), _preempted(daemon.pid)
         rss_mid = []
         while emit.poll() is None:
             time.sleep(1.0)
@@ -394,7 +429,8 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
         emit_late = [float(x) for line in emit_err for x in line.split()[4::2] if line.startswith("send lateness")]
         emit_err.close()
         time.sleep(1.0)
-        cpu1, rss1 = _cpu_s(daemon.pid), _rss_mb(daemon.pid)
+        cpu1, rss1, ccpu1 = _cpu_s(daemon.pid), _rss_mb(daemon.pid), _cpu_s(clients.pid)
+        pre1 = _preempted(daemon.pid)
         m1 = _metrics(ws_port)
         clients.stdin.write("stop\n")
         clients.stdin.flush()
@@ -492,8 +528,11 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
         ],
         "gc_collections": int(sum(v for k, v in m1.items() if k.startswith("vststream_gc_pause_us_count"))
                               - sum(v for k, v in m0.items() if k.startswith("vststream_gc_pause_us_count"))),
-        "client_cpu_pct": round(100.0 * res["cpu"] / max(wall, 1e-9), 1),
+        # over the measured window, as the daemon's (until 2026-12-18 it was the client process's
+        # whole CPU time, connecting and warm-up included, over the window)
+        "client_cpu_pct": round(100.0 * (ccpu1 - ccpu0) / max(wall, 1e-9), 1),
         "daemon_cpu_pct": round(100.0 * (cpu1 - cpu0) / max(wall, 1e-9), 1),
+        "daemon_preempted_per_s": round((pre1 - pre0) / max(wall, 1e-9), 1),
         "daemon_rss_mb_start_end_max": [round(rss0, 1), round(rss1, 1), round(max(rss_mid or [rss1]), 1)],
         # sampled once a second; about ten evenly spaced samples show whether it levels off or climbs
         "daemon_rss_mb_samples": [round(v, 1) for v in rss_mid[:: max(1, len(rss_mid) // 10)]],

@@ -358,3 +358,30 @@ async def test_prebuilt_frames_and_deflate_clients_get_the_same_messages() -> No
             assert _ws_header(0x2, 70000) == b"\x82\x7f" + (70000).to_bytes(8, "big")
     finally:
         await pub.aclose()
+
+
+async def test_prebuilt_frames_follow_each_clients_subscription() -> None:
+    """Clients on the pre-built path with different subscriptions, in any order in the client
+    set, each get their own bytes of one frame (the encoder remembers the last subscription's)."""
+    pub = await _publisher()
+    try:
+        async with connect(pub.url, compression=None) as a, connect(pub.url, compression=None) as b, \
+                connect(pub.url, compression=None) as c, connect(pub.url, compression=None) as d:
+            for ws in (a, b, c, d):
+                await _recv(ws)
+            await _wait_clients(pub, 4)
+            await b.send('{"type":"subscribe","format":"binary"}')
+            await c.send('{"type":"subscribe","fields":["segments"]}')
+            await d.send('{"type":"subscribe","fields":["segments"]}')  # equal to c's, another object
+            await asyncio.sleep(0.2)
+            for i in range(3):
+                pub.publish(pose_frame(SKEL, i))
+                ja, jc, jd = await _recv(a), await _recv(c), await _recv(d)
+                bb = await asyncio.wait_for(b.recv(), 5)
+                assert isinstance(bb, bytes) and pose_binary.decode_frame(bb).frame == i
+                assert ja["frame"] == jc["frame"] == jd["frame"] == i
+                sa, sc = ja["subjects"][0], jc["subjects"][0]  # type: ignore[index]
+                assert "markers" in sa and "segments" in sa and "markers" not in sc and "segments" in sc
+                assert jc == jd
+    finally:
+        await pub.aclose()

@@ -518,6 +518,8 @@ def _framed(enc: FrameEncoder, sub: Subscription) -> bytes:
     ``transport.write``: built once per frame per distinct subscription, then the same bytes go
     to every client without an extension (websockets' ``send_text`` + ``send_data`` would frame
     and copy it again for each client: ~10 µs a client here)."""
+    if sub is enc.last_sub:  # the previous client's subscription (usually the same object)
+        return enc.last_framed
     subjects, fields, fmt = sub.encoding_key
     key = (subjects, fields, _FRAMED_FORMAT.get(fmt, "ws-frame-text"))
     data = enc.cached(key)
@@ -529,6 +531,8 @@ def _framed(enc: FrameEncoder, sub: Subscription) -> bytes:
             payload = enc.json(sub)
             data = _ws_header(0x1, len(payload)) + payload
         enc.store(key, data)
+    enc.last_sub = sub
+    enc.last_framed = data
     return data
 
 

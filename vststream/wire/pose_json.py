@@ -242,11 +242,15 @@ class _SubjectParts:
 class FrameEncoder:
     """Encodes one ``PoseFrame`` for many subscriptions; each distinct subscription costs one encode."""
 
-    __slots__ = ("_cache", "_parts", "_unlabeled", "frame", "t_publish_us")
+    __slots__ = ("_cache", "_parts", "_unlabeled", "frame", "last_framed", "last_sub", "t_publish_us")
 
     def __init__(self, frame: PoseFrame, *, t_publish_us: int) -> None:
         self.frame = frame
         self.t_publish_us = t_publish_us
+        #: the subscription whose complete WebSocket frame was built last, and those bytes (the
+        #: fan-out's shortcut: most clients share one subscription object)
+        self.last_sub: Subscription | None = None
+        self.last_framed = b""
         self._parts = [_SubjectParts(s) for s in frame.subjects]
         self._unlabeled: list[list[float]] | None = None
         self._cache: dict[tuple[frozenset[str] | None, frozenset[str], str], bytes] = {}

@@ -467,3 +467,72 @@ async def test_a_failing_raw_tap_costs_no_frame_on_either_path() -> None:
     got, _reg, pipe = await _udp_stream("inline", 30, 0.003, raw_taps=(bad_tap,))
     assert got == list(range(30)) and pipe.frames_direct == 30
     assert calls == list(range(30)) and pipe.tap_errors == 30
+
+
+async def _callback_stream(url: str, send: Callable[[], Awaitable[None]], mode: str = "inline") -> tuple[list[int], Pipeline]:
+    """A real source from ``url`` (``open_source``) in a pipeline while ``send()`` feeds it: the
+    frame numbers published and the pipeline."""
+    from vststream.sources.registry import open_source
+
+    out = Collect()
+    pipe = Pipeline(
+        sources=[SourceSlot(url=url, factory=lambda: open_source(url))],
+        routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))], publishers=[out], metrics=Registry(),
+        restart_sources=False, processing=mode,
+    )
+    await _run(pipe, 0.3, during=send)
+    return [f.frame for f in out.frames], pipe
+
+
+async def test_serial_and_can_frames_are_processed_in_their_callback() -> None:
+    """A serial device (a real pseudo-terminal) and a CAN bus (python-can's virtual interface)
+    hand a frame to the pipeline in their loop callback as UDP does, when it is the only one that
+    arrived and nothing is queued: every frame published in order, most of them directly; a
+    route on the worker thread takes none that way."""
+    import os
+    import pty
+    import tty
+
+    import can
+
+    from vststream.wire import can_frames, serial_stream, vstm
+
+    pts = np.arange(9, dtype=np.float64).reshape(3, 3)
+    master, slave = pty.openpty()
+    tty.setraw(slave)
+    dev = os.ttyname(slave)
+    os.close(slave)
+
+    async def serial_send() -> None:
+        await asyncio.sleep(0.1)
+        for i in range(40):
+            os.write(master, serial_stream.encode_serial(vstm.encode(pts, frame=i, t_capture_us=now_us())))
+            await asyncio.sleep(0.004)
+
+    try:
+        for mode in ("inline", "thread"):
+            got, pipe = await _callback_stream(f"serial://{dev}?baud=921600", serial_send, mode)
+            assert got == list(range(40)), (mode, got)
+            if mode == "inline":
+                assert pipe.frames_direct >= 30, pipe.frames_direct
+            else:
+                assert pipe.frames_direct == 0
+    finally:
+        os.close(master)
+
+    channel = f"direct-{os.getpid()}"
+
+    async def can_send() -> None:
+        tx = can.Bus(interface="virtual", channel=channel)
+        try:
+            await asyncio.sleep(0.1)
+            for i in range(40):
+                for aid, data in can_frames.encode_can(pts, frame=i, t_capture_us=now_us()):
+                    tx.send(can.Message(arbitration_id=aid, data=data, is_extended_id=True))
+                await asyncio.sleep(0.004)
+        finally:
+            tx.shutdown()
+
+    got, pipe = await _callback_stream(f"can://virtual/{channel}", can_send)
+    assert got == list(range(40)), got
+    assert pipe.frames_direct >= 30, pipe.frames_direct

@@ -16,7 +16,7 @@ always in the worker (used for a child process, whose round trip must never bloc
 the two thread wake-ups and the GIL hand-overs (a thread competing with the loop for the GIL cut
 1 000 Hz to ~6 000 of 10 000 frames processed, with the daemon not even CPU-bound).
 
-A source that gets its frames in an event-loop callback (UDP) hands each one straight to the
+A source that gets its frames in an event-loop callback (UDP, serial, CAN) hands each one straight to the
 pipeline (``Source.push``) when nothing is in flight and the route runs frames on the loop: the
 frame is labeled, solved and published from that callback, without the two channel hand-overs
 (each a task wake-up, dearest after the loop slept). Otherwise, and for a stale frame, it takes

@@ -212,7 +212,7 @@ class Source(ABC):
         self._closed = False
         self._opened = False
         #: Set by the pipeline while the source is open: a source that gets its frames in an
-        #: event-loop callback (UDP) offers each one to it (``_offer``) when none is queued; True
+        #: event-loop callback (UDP, serial, CAN) offers each one to it (``_offer``) when none is queued; True
         #: means the pipeline took the frame, and ``read`` never returns it.
         self.push: Callable[[MarkerFrame], bool] | None = None
 

@@ -366,8 +366,8 @@ class CanSource(Reopening, Source):
             self._warn.warning(
                 "%s: %d capture frames lost on the CAN bus so far (incomplete)", self.url.raw, lost
             )
-        for f in frames:
-            mf = MarkerFrame(
+        mfs = [
+            MarkerFrame(
                 points=f.points,
                 ids=f.ids,
                 residuals=None,
@@ -376,6 +376,13 @@ class CanSource(Reopening, Source):
                 t_receive_us=t_rx,
                 source_id=self.url.raw,
             )
+            for f in frames
+        ]
+        # one frame and nothing queued: the pipeline may take it now (and label it in this
+        # callback); several at once are a backlog, for the channel's latest-wins as before
+        if len(mfs) == 1 and not len(self._channel) and self._offer(mfs[0]):
+            return
+        for mf in mfs:
             if self._channel.put(mf):
                 c.dropped += 1
 

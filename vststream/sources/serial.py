@@ -173,6 +173,7 @@ class SerialSource(Reopening, Source):
             )
         elif dec.counters.corrupt_bytes != before_bytes:
             c.corrupt_bytes += dec.counters.corrupt_bytes - before_bytes
+        frames: list[MarkerFrame] = []
         for m in msgs:
             out = vstm.decode(m)
             if isinstance(out, vstm.Rejected):
@@ -182,7 +183,13 @@ class SerialSource(Reopening, Source):
                 continue
             if out.invalid_points:
                 c.invalid_points += out.invalid_points
-            if self._channel.put(out.to_marker_frame(t_receive_us=t_rx, source_id=self.url.raw)):
+            frames.append(out.to_marker_frame(t_receive_us=t_rx, source_id=self.url.raw))
+        # one frame and nothing queued: the pipeline may take it now (and label it in this
+        # callback); several at once are a backlog, for the channel's latest-wins as before
+        if len(frames) == 1 and not len(self._channel) and self._offer(frames[0]):
+            return
+        for f in frames:
+            if self._channel.put(f):
                 c.dropped += 1
 
     async def read(self) -> MarkerFrame | None:

@@ -285,16 +285,22 @@ async def test_slow_reader_on_latest_gets_fresh_frames_not_a_backlog() -> None:
     Kernel socket buffers would otherwise hold hundreds of stale frames for it (the server's
     send buffer and vststream.client's receive buffer are both capped for that reason).
     """
+    import dataclasses
+
     from vststream.client import Client
 
     pub = await _publisher()
     published = 0
     stop = asyncio.Event()
+    # one pose, renumbered: building a pose per frame (forward kinematics in numpy) made the
+    # stream's rate depend on the machine's speed, and on a slow one it was barely faster than
+    # the reader
+    base = pose_frame(SKEL, 0)
 
     async def produce() -> None:
         nonlocal published
         while not stop.is_set():
-            pub.publish(pose_frame(SKEL, published))
+            pub.publish(dataclasses.replace(base, frame=published, latency_us={}))
             published += 1
             await asyncio.sleep(0.001)
 
@@ -314,7 +320,7 @@ async def test_slow_reader_on_latest_gets_fresh_frames_not_a_backlog() -> None:
     finally:
         await pub.aclose()
     assert len(set(got)) == len(got) and got == sorted(got)
-    assert published > 5 * len(got), "the stream was not faster than the reader"
+    assert published > 5 * len(got), f"the stream was not faster than the reader: {published} published, {len(got)} read"
     # frames buffered between server and reader come in unbroken runs; latest-wins shows as jumps.
     # The runs are bounded by the capped buffers (a few dozen frames; measured 13-47 here), not by the
     # kernel's autotuned MBs (before the caps: one unbroken run, seconds behind).

@@ -27,6 +27,12 @@ def frames(draw: st.DrawFn) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, 
     return pts, ids, res, frame, t
 
 
+#: decode runs a compiled kernel: its first call in a process loads it (hundreds of ms), which is
+#: not what these tests time
+JIT = settings(deadline=None)
+
+
+@JIT
 @given(frames())
 def test_random_frames_round_trip(f: tuple[np.ndarray, np.ndarray | None, np.ndarray, int, int]) -> None:
     pts, ids, res, frame, t = f
@@ -45,13 +51,14 @@ def test_random_frames_round_trip(f: tuple[np.ndarray, np.ndarray | None, np.nda
     assert np.array_equal(np.isnan(d.residuals), np.isnan(res))
 
 
-@settings(max_examples=300)
+@settings(max_examples=300, deadline=None)
 @given(st.binary(max_size=200))
 def test_random_bytes_never_raise(data: bytes) -> None:
     out = vstm.decode(data)
     assert isinstance(out, vstm.Decoded | vstm.Rejected)
 
 
+@JIT
 @given(st.binary(min_size=0, max_size=100))
 def test_random_bytes_behind_a_valid_header_are_judged_by_length(tail: bytes) -> None:
     n = len(tail) // 16
@@ -65,6 +72,7 @@ def test_random_bytes_behind_a_valid_header_are_judged_by_length(tail: bytes) ->
         assert np.isfinite(out.points).all()
 
 
+@JIT
 @given(st.binary(min_size=0, max_size=16 * 12).filter(lambda b: len(b) % 16 == 0), st.booleans())
 def test_any_point_bytes_decode_as_the_layout_says(tail: bytes, with_ids: bool) -> None:
     """Every bit pattern, NaN and infinite coordinates and unknown residuals included, reads as the
@@ -145,3 +153,17 @@ def test_to_marker_frame() -> None:
     f = d.to_marker_frame(t_receive_us=42, source_id="udp://x")
     assert f.frame == 5 and f.t_capture_us == 1000 and f.t_receive_us == 42 and f.n == 3
     assert vstm.encode_frame(f) == _good()
+
+
+def test_bytes_bytearray_and_unaligned_views_decode_alike() -> None:
+    """The point views may be read-only (bytes) or writable, aligned or not (a memoryview into a
+    larger buffer at an odd offset): every one decodes to the same frame."""
+    pts = np.array([[1.5, -2.25, 3.0], [np.nan, 0.0, 0.0], [1e5, -1e5, 7.125]])
+    msg = vstm.encode(pts, frame=9, t_capture_us=11, ids=[3, 4, 5], residuals=[0.5, np.nan, np.nan])
+    outs = [vstm.decode(x) for x in (msg, bytearray(msg), memoryview(b"x" + msg)[1:], memoryview(bytearray(b"abc" + msg))[3:])]
+    for d in outs:
+        assert isinstance(d, vstm.Decoded) and d.frame == 9 and d.invalid_points == 1
+        np.testing.assert_array_equal(d.points, pts[[0, 2]])
+        assert d.ids is not None
+        np.testing.assert_array_equal(d.ids, [3, 5])
+        np.testing.assert_array_equal(d.residuals, [0.5, np.nan])

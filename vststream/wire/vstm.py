@@ -18,10 +18,12 @@ Flag bits other than bit 0 are ignored on decode (a later version may define the
 from __future__ import annotations
 
 import enum
-import math
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any, TypeVar, cast
 
+import numba
 import numpy as np
 import numpy.typing as npt
 
@@ -40,9 +42,16 @@ RESIDUAL_UNIT_MM = 0.01
 NO_RESIDUAL = 0xFFFF
 _MAX_RESIDUAL_MM = (NO_RESIDUAL - 1) * RESIDUAL_UNIT_MM
 
-#: One point on the wire, as a numpy structured dtype (decode is one ``frombuffer``).
+#: One point on the wire, as a numpy structured dtype (what encode fills).
 POINT_DTYPE = np.dtype([("id", "<u2"), ("residual", "<u2"), ("xyz", "<f4", (3,))])
 assert POINT_DTYPE.itemsize == POINT_SIZE
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def njit(f: _F) -> _F:
+    """``numba.njit(cache=True)`` keeping the function's type for mypy."""
+    return cast(_F, numba.njit(cache=True, nogil=True)(f))
 
 
 class Reject(enum.Enum):
@@ -102,28 +111,53 @@ def decode(data: bytes | bytearray | memoryview) -> Decoded | Rejected:
         return Rejected(reason=Reject.TOO_MANY_POINTS, n_bytes=n_bytes)
     if n_bytes != HEADER_SIZE + POINT_SIZE * n:
         return Rejected(reason=Reject.BAD_LENGTH, n_bytes=n_bytes)
-    rec = np.frombuffer(data, dtype=POINT_DTYPE, count=n, offset=HEADER_SIZE)
-    xyz = rec["xyz"].astype(np.float64)
-    res_raw = rec["residual"]
-    residuals = res_raw * RESIDUAL_UNIT_MM
-    residuals[res_raw == NO_RESIDUAL] = np.nan
-    ids: IntArray | None = rec["id"].astype(np.int64) if flags & FLAG_IDS else None
-    invalid = 0
-    # fast path: one reduction (a float64 sum of float32 values cannot overflow) says all rows are finite
-    if not math.isfinite(float(xyz.sum())):
-        keep = np.isfinite(xyz).all(axis=1)
-        invalid = n - int(np.count_nonzero(keep))
-        xyz = xyz[keep]
-        residuals = residuals[keep]
-        ids = None if ids is None else ids[keep]
+    # the points as two views of the same bytes: 16-bit words (id, residual at words 0, 1 of each
+    # point's 8) and 32-bit floats (x y z at floats 1..3 of each point's 4); one compiled pass
+    # reads them (a dozen small numpy calls did, ~8 µs warm and ~60 µs after an idle gap)
+    words = np.frombuffer(data, dtype="<u2", count=8 * n, offset=HEADER_SIZE).reshape(n, 8)
+    floats = np.frombuffer(data, dtype="<f4", count=4 * n, offset=HEADER_SIZE).reshape(n, 4)
+    with_ids = bool(flags & FLAG_IDS)
+    xyz, residuals, ids, invalid = nb_decode_points(words, floats, with_ids)
     return Decoded(
         frame=int(frame),
         t_capture_us=int(t_capture_us),
         points=xyz,
-        ids=ids,
+        ids=ids if with_ids else None,
         residuals=residuals,
-        invalid_points=invalid,
+        invalid_points=int(invalid),
     )
+
+
+@njit
+def nb_decode_points(
+    words: npt.NDArray[np.uint16], floats: npt.NDArray[np.float32], with_ids: bool
+) -> tuple[FloatArray, FloatArray, IntArray, int]:
+    """The points with three finite coordinates: xyz (K, 3) float64 mm, residuals (K,) mm (NaN =
+    unknown), ids (K,) (empty without ids), and how many points were dropped."""
+    n = floats.shape[0]
+    keep = 0
+    for i in range(n):
+        if np.isfinite(floats[i, 1]) and np.isfinite(floats[i, 2]) and np.isfinite(floats[i, 3]):
+            keep += 1
+    xyz = np.empty((keep, 3))
+    res = np.empty(keep)
+    ids = np.empty(keep if with_ids else 0, dtype=np.int64)
+    k = 0
+    for i in range(n):
+        x = floats[i, 1]
+        y = floats[i, 2]
+        z = floats[i, 3]
+        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+            continue
+        xyz[k, 0] = x
+        xyz[k, 1] = y
+        xyz[k, 2] = z
+        r = words[i, 1]
+        res[k] = np.nan if r == NO_RESIDUAL else r * RESIDUAL_UNIT_MM
+        if with_ids:
+            ids[k] = words[i, 0]
+        k += 1
+    return xyz, res, ids, n - keep
 
 
 def encode(

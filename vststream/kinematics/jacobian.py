@@ -31,15 +31,13 @@ numpy functions here (tests compare them).
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, TypeVar, cast
 
-import numba
 import numpy as np
 import numpy.typing as npt
 
 from vststream.geometry.rotations import helical_to_matrix, helical_to_quat, quat_to_helical, skew
+from vststream.jit import njit
 from vststream.kinematics.forward import Poses, forward
 from vststream.kinematics.tree import JointType, Skeleton
 
@@ -47,12 +45,6 @@ FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
 
-_F = TypeVar("_F", bound=Callable[..., Any])
-
-
-def njit(f: _F) -> _F:
-    """``numba.njit(cache=True)`` keeping the function's type for mypy."""
-    return cast(_F, numba.njit(cache=True, nogil=True)(f))
 
 
 # DOF kinds

@@ -39,23 +39,15 @@ Inputs are float64 / int64 / bool C-contiguous arrays; in-place outputs are arra
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any, TypeVar, cast
-
-import numba
 import numpy as np
 import numpy.typing as npt
+
+from vststream.jit import njit
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
 
-_F = TypeVar("_F", bound=Callable[..., Any])
-
-
-def njit(f: _F) -> _F:
-    """``numba.njit(cache=True)`` keeping the function's type for mypy."""
-    return cast(_F, numba.njit(cache=True, nogil=True)(f))
 
 
 @njit

@@ -27,12 +27,12 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
+from vststream.jit import njit
 from vststream.kinematics.jacobian import (
     KIND_TRANS,
     nb_dof_axes,
     nb_forward,
     nb_left_jacobian,
-    njit,
 )
 
 FloatArray = npt.NDArray[np.float64]

@@ -19,15 +19,13 @@ from __future__ import annotations
 
 import enum
 import struct
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, TypeVar, cast
 
-import numba
 import numpy as np
 import numpy.typing as npt
 
 from vststream.frames import MAX_POINTS, NO_ID, FloatArray, IntArray, MarkerFrame
+from vststream.jit import njit
 
 MAGIC = b"VSTM"
 VERSION = 1
@@ -46,12 +44,6 @@ _MAX_RESIDUAL_MM = (NO_RESIDUAL - 1) * RESIDUAL_UNIT_MM
 POINT_DTYPE = np.dtype([("id", "<u2"), ("residual", "<u2"), ("xyz", "<f4", (3,))])
 assert POINT_DTYPE.itemsize == POINT_SIZE
 
-_F = TypeVar("_F", bound=Callable[..., Any])
-
-
-def njit(f: _F) -> _F:
-    """``numba.njit(cache=True)`` keeping the function's type for mypy."""
-    return cast(_F, numba.njit(cache=True, nogil=True)(f))
 
 
 class Reject(enum.Enum):

@@ -45,8 +45,6 @@ FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
 
-
-
 # DOF kinds
 KIND_HINGE = 0
 KIND_HS0 = 1

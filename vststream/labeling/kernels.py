@@ -49,7 +49,6 @@ IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
 
 
-
 @njit
 def nb_predict(
     q: FloatArray, q_prev: FloatArray, markers: FloatArray, markers_prev: FloatArray, rot_start: IntArray,

@@ -45,7 +45,6 @@ POINT_DTYPE = np.dtype([("id", "<u2"), ("residual", "<u2"), ("xyz", "<f4", (3,))
 assert POINT_DTYPE.itemsize == POINT_SIZE
 
 
-
 class Reject(enum.Enum):
     """Why a whole message was rejected."""
 

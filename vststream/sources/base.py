@@ -17,7 +17,7 @@ import asyncio
 import logging
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
 from types import TracebackType
 from typing import ClassVar, Self, TypeVar
@@ -25,6 +25,7 @@ from urllib.parse import parse_qs, urlsplit
 
 from vststream.errors import SourceError
 from vststream.frames import MarkerFrame
+from vststream.sources._bounded import FrameChannel
 
 
 @dataclass(slots=True)
@@ -212,18 +213,22 @@ class Source(ABC):
         self._closed = False
         self._opened = False
         #: Set by the pipeline while the source is open: a source that gets its frames in an
-        #: event-loop callback (UDP, serial, CAN) offers each one to it (``_offer``) when none is queued; True
+        #: event-loop callback (UDP, serial, CAN) offers a lone one to it (``_hand_over``); True
         #: means the pipeline took the frame, and ``read`` never returns it.
         self.push: Callable[[MarkerFrame], bool] | None = None
 
-    def _offer(self, frame: MarkerFrame) -> bool:
-        """Hand ``frame`` to ``push``; False: queue it as usual. Call it only with nothing queued
-        (the frames stay in order)."""
+    def _hand_over(self, channel: FrameChannel, frames: Sequence[MarkerFrame]) -> None:
+        """The frames one event-loop callback brought. A lone frame with nothing queued is offered
+        to ``push`` (the pipeline may label it right there); otherwise, and when it declines, they
+        go to ``channel`` (several at once are a backlog, for its latest-wins), each frame the
+        channel pushes out counted as dropped. Either way the frames stay in order."""
         push = self.push
-        if push is None or not push(frame):
-            return False
-        self.counters.frames += 1
-        return True
+        if push is not None and len(frames) == 1 and not len(channel) and push(frames[0]):
+            self.counters.frames += 1
+            return
+        for f in frames:
+            if channel.put(f):
+                self.counters.dropped += 1
 
     @classmethod
     def from_url(cls, url: SourceUrl) -> Self:

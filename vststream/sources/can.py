@@ -366,7 +366,7 @@ class CanSource(Reopening, Source):
             self._warn.warning(
                 "%s: %d capture frames lost on the CAN bus so far (incomplete)", self.url.raw, lost
             )
-        mfs = [
+        self._hand_over(self._channel, [
             MarkerFrame(
                 points=f.points,
                 ids=f.ids,
@@ -377,14 +377,7 @@ class CanSource(Reopening, Source):
                 source_id=self.url.raw,
             )
             for f in frames
-        ]
-        # one frame and nothing queued: the pipeline may take it now (and label it in this
-        # callback); several at once are a backlog, for the channel's latest-wins as before
-        if len(mfs) == 1 and not len(self._channel) and self._offer(mfs[0]):
-            return
-        for mf in mfs:
-            if self._channel.put(mf):
-                c.dropped += 1
+        ])
 
     async def read(self) -> MarkerFrame | None:
         return await self._channel.get()

@@ -184,13 +184,7 @@ class SerialSource(Reopening, Source):
             if out.invalid_points:
                 c.invalid_points += out.invalid_points
             frames.append(out.to_marker_frame(t_receive_us=t_rx, source_id=self.url.raw))
-        # one frame and nothing queued: the pipeline may take it now (and label it in this
-        # callback); several at once are a backlog, for the channel's latest-wins as before
-        if len(frames) == 1 and not len(self._channel) and self._offer(frames[0]):
-            return
-        for f in frames:
-            if self._channel.put(f):
-                c.dropped += 1
+        self._hand_over(self._channel, frames)
 
     async def read(self) -> MarkerFrame | None:
         return await self._channel.get()

@@ -223,12 +223,7 @@ class UdpSource(Source):
             self._warn.warning(
                 "%s: %d points with non-finite coordinates dropped", self.url.raw, out.invalid_points
             )
-        frame = out.to_marker_frame(t_receive_us=t_rx, source_id=self.url.raw)
-        # nothing queued: the pipeline may take the frame now (and label it in this callback)
-        if not len(self._channel) and self._offer(frame):
-            return
-        if self._channel.put(frame):
-            c.dropped += 1
+        self._hand_over(self._channel, (out.to_marker_frame(t_receive_us=t_rx, source_id=self.url.raw),))
 
     async def read(self) -> MarkerFrame | None:
         return await self._channel.get()

@@ -373,24 +373,12 @@ async def _udp_stream(mode: str, n: int, gap_s: float, lag_of: Callable[[int], i
     from vststream.sources.udp import UdpSource
     from vststream.wire import vstm
 
-    out = Collect()
-    reg = Registry()
-    made: list[UdpSource] = []
-
-    def factory() -> UdpSource:
-        made.append(UdpSource(SourceUrl.parse("udp://127.0.0.1:0")))
-        return made[-1]
-
-    pipe = Pipeline(
-        sources=[SourceSlot(url="udp://127.0.0.1:0", factory=factory)],
-        routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))], publishers=[out], metrics=reg,
-        restart_sources=False, processing=mode, raw_taps=raw_taps,
-    )
     pts = np.zeros((3, 3))
 
-    async def send() -> None:
-        assert made[0].bound is not None
-        port = made[0].bound[1]
+    async def send(pipe: Pipeline) -> None:
+        src = pipe.slots[0].source
+        assert isinstance(src, UdpSource) and src.bound is not None
+        port = src.bound[1]
         await asyncio.sleep(0.05)
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
             for i in range(n):
@@ -398,7 +386,23 @@ async def _udp_stream(mode: str, n: int, gap_s: float, lag_of: Callable[[int], i
                     await asyncio.sleep(gap_s)
                 tx.sendto(vstm.encode(pts, frame=i, t_capture_us=now_us() - lag_of(i)), ("127.0.0.1", port))
 
-    await _run(pipe, 0.2, during=send)
+    return await _callback_stream("udp://127.0.0.1:0", send, mode, raw_taps)
+
+
+async def _callback_stream(url: str, send: Callable[[Pipeline], Awaitable[None]], mode: str = "inline",
+                           raw_taps: tuple[Callable[[MarkerFrame], None], ...] = ()) -> tuple[list[int], Registry, Pipeline]:
+    """A real source from ``url`` (``open_source``) in a pipeline with the echo processor while
+    ``send(pipe)`` feeds it: the frame numbers published, the metrics and the pipeline."""
+    from vststream.sources.registry import open_source
+
+    out = Collect()
+    reg = Registry()
+    pipe = Pipeline(
+        sources=[SourceSlot(url=url, factory=lambda: open_source(url))],
+        routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))], publishers=[out], metrics=reg,
+        restart_sources=False, processing=mode, raw_taps=raw_taps,
+    )
+    await _run(pipe, 0.2, during=lambda: send(pipe))
     return [f.frame for f in out.frames], reg, pipe
 
 
@@ -469,21 +473,6 @@ async def test_a_failing_raw_tap_costs_no_frame_on_either_path() -> None:
     assert calls == list(range(30)) and pipe.tap_errors == 30
 
 
-async def _callback_stream(url: str, send: Callable[[], Awaitable[None]], mode: str = "inline") -> tuple[list[int], Pipeline]:
-    """A real source from ``url`` (``open_source``) in a pipeline while ``send()`` feeds it: the
-    frame numbers published and the pipeline."""
-    from vststream.sources.registry import open_source
-
-    out = Collect()
-    pipe = Pipeline(
-        sources=[SourceSlot(url=url, factory=lambda: open_source(url))],
-        routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))], publishers=[out], metrics=Registry(),
-        restart_sources=False, processing=mode,
-    )
-    await _run(pipe, 0.3, during=send)
-    return [f.frame for f in out.frames], pipe
-
-
 async def test_serial_and_can_frames_are_processed_in_their_callback() -> None:
     """A serial device (a real pseudo-terminal) and a CAN bus (python-can's virtual interface)
     hand a frame to the pipeline in their loop callback as UDP does, when it is the only one that
@@ -503,7 +492,7 @@ async def test_serial_and_can_frames_are_processed_in_their_callback() -> None:
     dev = os.ttyname(slave)
     os.close(slave)
 
-    async def serial_send() -> None:
+    async def serial_send(_pipe: Pipeline) -> None:
         await asyncio.sleep(0.1)
         for i in range(40):
             os.write(master, serial_stream.encode_serial(vstm.encode(pts, frame=i, t_capture_us=now_us())))
@@ -511,7 +500,7 @@ async def test_serial_and_can_frames_are_processed_in_their_callback() -> None:
 
     try:
         for mode in ("inline", "thread"):
-            got, pipe = await _callback_stream(f"serial://{dev}?baud=921600", serial_send, mode)
+            got, _reg, pipe = await _callback_stream(f"serial://{dev}?baud=921600", serial_send, mode)
             assert got == list(range(40)), (mode, got)
             if mode == "inline":
                 assert pipe.frames_direct >= 30, pipe.frames_direct
@@ -522,7 +511,7 @@ async def test_serial_and_can_frames_are_processed_in_their_callback() -> None:
 
     channel = f"direct-{os.getpid()}"
 
-    async def can_send() -> None:
+    async def can_send(_pipe: Pipeline) -> None:
         tx = can.Bus(interface="virtual", channel=channel)
         try:
             await asyncio.sleep(0.1)
@@ -533,6 +522,6 @@ async def test_serial_and_can_frames_are_processed_in_their_callback() -> None:
         finally:
             tx.shutdown()
 
-    got, pipe = await _callback_stream(f"can://virtual/{channel}", can_send)
+    got, _reg, pipe = await _callback_stream(f"can://virtual/{channel}", can_send)
     assert got == list(range(40)), got
     assert pipe.frames_direct >= 30, pipe.frames_direct

@@ -31,20 +31,26 @@ from vststream.wire import pose_binary, pose_udp
 from vststream.wire.pose_json import FrameEncoder
 
 
+def pose_frames(n: int, subjects: int = 1) -> list[PoseFrame]:
+    """``n`` frames the daemon would publish: the demo model's simulated walk (``target``, or
+    ``stress-two`` for several subjects) through ``FrameProcessor``, after 240 frames of boot."""
+    skel = compile_model(load_demo())
+    name = "target" if subjects == 1 else "stress-two"
+    kw = {} if subjects == 1 else {"subjects": subjects, "subject_spacing_mm": 1200.0}
+    warm = 240
+    sim = Simulator(skel, preset(name, frames=warm + n, seed=1, **kw))
+    first = sim.frame(0)
+    proc = FrameProcessor([(nm, skel) for nm in first.subject_names], rate_hz=240.0)
+    return [proc.process(sim.frame(i).to_marker_frame()) for i in range(warm + n)][warm:]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--subjects", type=int, default=1)
     args = ap.parse_args()
-    skel = compile_model(load_demo())
-    name = "target" if args.subjects == 1 else "stress-two"
-    kw = {} if args.subjects == 1 else {"subjects": args.subjects, "subject_spacing_mm": 1200.0}
-    warm = 240
-    sim = Simulator(skel, preset(name, frames=warm + args.frames, seed=1, **kw))
-    first = sim.frame(0)
-    proc = FrameProcessor([(n, skel) for n in first.subject_names], rate_hz=240.0)
-    frames = [proc.process(sim.frame(i).to_marker_frame()) for i in range(warm + args.frames)][warm:]
+    frames = pose_frames(args.frames, args.subjects)
 
     def per_frame(fn: Callable[[PoseFrame], object]) -> float:
         times = []

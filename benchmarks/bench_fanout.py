@@ -40,18 +40,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_e2e import _RawClient
+from bench_encode import pose_frames
 
-from vststream.frames import PoseFrame
-from vststream.kinematics import compile as compile_model
-from vststream.labeling.processor import FrameProcessor
 from vststream.publishers.websocket import (
     DEFAULT_SUBSCRIPTION,
     WebSocketPublisher,
     WebSocketSettings,
     _framed,
 )
-from vststream.sim import Simulator, preset
-from vststream.template import load_demo
 from vststream.wire.pose_json import FrameEncoder
 
 
@@ -79,16 +75,8 @@ async def _reader(port: int, n: int) -> None:
     print(f"MIN {min(counts)}", flush=True)
 
 
-def _frames(n: int) -> list[PoseFrame]:
-    skel = compile_model(load_demo())
-    warm = 240
-    sim = Simulator(skel, preset("target", frames=warm + n, seed=1))
-    proc = FrameProcessor([(nm, skel) for nm in sim.frame(0).subject_names], rate_hz=240.0)
-    return [proc.process(sim.frame(i).to_marker_frame()) for i in range(warm + n)][warm:]
-
-
 async def _main(args: argparse.Namespace) -> int:
-    frames = _frames(args.frames)
+    frames = pose_frames(args.frames)
     pub = WebSocketPublisher(WebSocketSettings(host="127.0.0.1", port=0))
     await pub.open()
     child = subprocess.Popen(

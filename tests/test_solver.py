@@ -410,6 +410,7 @@ def test_numba_equals_numpy(skel_name: str) -> None:
         np.testing.assert_allclose(a.seg2parent_R, b.seg2parent_R, rtol=0, atol=1e-10)
         np.testing.assert_allclose(a.residuals, b.residuals, rtol=0, atol=1e-8)
         np.testing.assert_array_equal(a.occluded, b.occluded)
+        np.testing.assert_array_equal(a.dof_determined, b.dof_determined)
         np.testing.assert_array_equal(a.used, b.used)
         assert (a.iterations, a.converged) == (b.iterations, b.converged)
         assert a.quality == pytest.approx(b.quality, abs=1e-9)

@@ -615,6 +615,17 @@ def nb_fit(
         low = min(low, fst[r])
         if low >= r:  # rows r.. do not reach before r: r starts a block
             end = r
+    # rows below each column k that reach it (fst[r] <= k), in increasing order
+    reach_ptr = np.empty(d + 1, dtype=np.int64)
+    reach_row = np.empty(d * (d - 1) // 2, dtype=np.int64)
+    c = 0
+    for k in range(d):
+        reach_ptr[k] = c
+        for r in range(k + 1, blk_end[k]):
+            if fst[r] <= k:
+                reach_row[c] = r
+                c += 1
+    reach_ptr[d] = c
     n_free = 0
     n_det = 0
     x = np.empty(d)
@@ -623,14 +634,25 @@ def nb_fit(
         if not fr_e[i]:
             determined[ei] = True
             continue
-        # column i of L⁻¹: solve L x = e_i (x_j = 0 for j < i)
+        # column i of L⁻¹: solve L x = e_i (x_j = 0 for j < i), by columns of L: once x[k] is
+        # final it is taken off every later row that reaches column k. Each row gets the same
+        # terms in the same order as a row-by-row solve, but the rows' updates do not wait on
+        # each other, and a zero x[k] (a row outside the column's ancestors: most of them) adds
+        # nothing and is skipped.
+        e = blk_end[i]
+        for r in range(i, e):
+            x[r] = 0.0
+        x[i] = 1.0
         var = 0.0
-        for r in range(i, blk_end[i]):
-            t = 1.0 if r == i else 0.0
-            for k in range(max(i, fst[r]), r):
-                t -= lo[r, k] * x[k]
-            x[r] = t / lo[r, r]
-            var += x[r] * x[r]
+        for k in range(i, e):
+            xk = x[k] / lo[k, k]
+            x[k] = xk
+            var += xk * xk
+            if xk == 0.0:
+                continue
+            for c in range(reach_ptr[k], reach_ptr[k + 1]):
+                r = reach_row[c]
+                x[r] -= lo[r, k] * xk
         determined[ei] = var <= det_var_max[ei]
         n_free += 1
         if determined[ei]:

@@ -581,8 +581,9 @@ def test_mask_kernels_of_the_step_equal_their_numpy_expressions() -> None:
 
 
 def test_round1_rows_numba_equal_numpy() -> None:
-    """Round 1's predicted rows and gate sigmas (vouched markers widened, unseen ones growing,
-    capped) equal the numpy reference, which is the labeler's former code."""
+    """Round 1's predicted rows and gate sigmas (vouched markers widened, markers with a residual
+    history above the tight floor at least at their round-2 sigma, unseen ones growing, capped)
+    equal the numpy reference."""
     rng = np.random.default_rng(47)
     for it in range(100):
         mk = int(rng.integers(1, 45))
@@ -591,14 +592,45 @@ def test_round1_rows_numba_equal_numpy() -> None:
         base = rng.uniform(1.0, 4.0, mk)
         vouched = rng.random(mk) < 0.3
         resid_ms = rng.uniform(0.0, 900.0, mk)
+        resid_ms[rng.random(mk) < 0.05] = np.nan
         miss = rng.choice(np.array([0, 1, 2, 7, 10**4, 10**6]), mk).astype(np.int64)
         gap = int(rng.integers(1, 4))
-        args = (pred, m, base, bool(it % 2), vouched, resid_ms, 3.0, miss, gap, 6.0 * gap, 3.0, 40.0)
+        rms = float(rng.uniform(0.5, 15.0))
+        args = (pred, m, base, bool(it % 2), vouched, resid_ms, 3.0, miss, gap, 6.0 * gap, 3.0, 40.0, rms, 1.5, 2.5, 100.0)
         rows_nb, sig_nb = nb_round1_rows(*args)
         rows_np, sig_np = round1_rows_numpy(*args)
         np.testing.assert_array_equal(rows_nb, rows_np)
         np.testing.assert_array_equal(sig_nb, sig_np)
         assert rows_nb.shape == (m.size, 3) and sig_nb.shape == (m.size,)
+
+
+def test_round1_gate_follows_a_high_residual_history() -> None:
+    """A marker that sits off its model marker (residual RMS above 10 mm) gets its round-2 sigma
+    in round 1 too, in quadrature with the prediction's; the others keep their own noise sigma
+    (also one a few mm off, as after a kick), and a vouched marker keeps the chain search's
+    widening."""
+    m = np.arange(5, dtype=np.int64)
+    base = np.full(5, 1.0)
+    resid_ms = np.array([1.0, 28.0**2, 28.0**2, 28.0**2, 6.0**2])  # mm²: exact, 28 mm RMS off, 6 mm
+    vouched = np.array([False, False, True, False, False])
+    miss = np.zeros(5, dtype=np.int64)
+    wide = 10.0**2
+    args = (np.zeros((5, 3)), m, base, True, vouched, resid_ms, 3.0, miss, 1, 6.0, 3.0, 40.0, 11.0, 1.5, 2.5, wide)
+    _, sig = nb_round1_rows(*args)
+    tight = nb_tight_sigma(m, base, resid_ms, 11.0, 3.0, 1.5, 2.5)
+    assert sig[0] == pytest.approx(np.sqrt(1.0 + 36.0))  # nothing to widen
+    assert sig[4] == sig[0]  # 6 mm RMS: below the 10 mm bound
+    assert sig[1] == pytest.approx(np.sqrt(tight[1] ** 2 + 36.0))  # the round-2 sigma: 1.5 x 11 mm
+    assert tight[1] == pytest.approx(16.5)
+    assert sig[2] == pytest.approx(np.sqrt(1.0 + 4.0 * (28.0**2 - 9.0) + 36.0))  # vouched: as before
+    # a point 28 mm from the prediction passes the round-1 gate now (it did not at sigma 6.1 mm)
+    assert (28.0 / sig[1]) ** 2 < CHI2_3_999 < (28.0 / sig[0]) ** 2
+    # the widening is capped as round 2's is: a far worse history gets no wider a gate
+    worse = resid_ms.copy()
+    worse[3] = 500.0**2
+    _, sig_worse = nb_round1_rows(np.zeros((5, 3)), m, base, True, vouched, worse, 3.0, miss, 1, 6.0, 3.0, 40.0,
+                                  11.0, 1.5, 2.5, wide)
+    assert sig_worse[3] == pytest.approx(sig[3])
 
 
 def test_chain_group_tests_numba_equals_numpy(skel: Skeleton) -> None:

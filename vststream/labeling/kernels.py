@@ -813,22 +813,37 @@ def nb_reject_limit(
 def round1_rows_numpy(
     pred_markers: FloatArray, m: IntArray, base_sigma: FloatArray, any_vouched: bool, vouched: BoolArray,
     resid_ms: FloatArray, sigma_tight_mm: float, miss: IntArray, gap: int, sigma_pred_mm: float, growth_mm: float,
-    cap_mm: float,
+    cap_mm: float, rms_ema: float, subject_rms_factor: float, resid_factor: float, wide_ms: float,
 ) -> tuple[FloatArray, FloatArray]:
     """Round 1's rows of ``Labeler.step`` for markers m: their predicted positions (k, 3) and gate
     sigmas (k,) (the reference of ``nb_round1_rows``).
 
-    The noise sigma is the marker's own; for a marker a chain search placed (``vouched``, until it
+    The noise sigma is the marker's own. For a marker a chain search placed (``vouched``, until it
     is next unlabeled) it is widened by twice the part of its residual history above the tight
     floor: a model marker 30 mm off its subject's marker keeps its label through round 1 instead of
-    being dropped and pulling its segment away. Not for every marker: a wrong label's residual
-    history would widen its own gate and keep it. The prediction's uncertainty is added as
-    ``predict.prediction_sigma`` does, growing with the frames unseen (times ``gap``)."""
+    being dropped and pulling its segment away. Any other marker whose residual history (mean
+    square, mm²) is above ``wide_ms`` gets at least its round-2 sigma (``nb_tight_sigma``, capped
+    as there, so a wrong label's history cannot widen its own gate further than round 2 would):
+    the Robo thorax's CLAV, 28 mm off its model marker, is then labeled in round 1, and round 2
+    has nothing to add and no fit to redo. ``wide_ms`` is well above the tight floor: a marker
+    whose fit was poor for a few frames (a kick, a re-acquisition) keeps its own sigma. The
+    prediction's uncertainty is added as ``predict.prediction_sigma`` does, growing with the
+    frames unseen (times ``gap``)."""
+    b = base_sigma[m]
+    v = resid_ms[m] - sigma_tight_mm**2
     if not any_vouched:
-        base = base_sigma[m]
+        base = b
+        vch = np.zeros(m.size, dtype=bool)
     else:
-        excess = np.where(vouched[m], np.maximum(resid_ms[m] - sigma_tight_mm**2, 0.0), 0.0)
-        base = np.sqrt(base_sigma[m] ** 2 + 4.0 * excess)
+        vch = vouched[m]
+        excess = np.where(vch, np.maximum(v, 0.0), 0.0)
+        base = np.sqrt(b**2 + 4.0 * excess)
+    floor = np.maximum(np.maximum(sigma_tight_mm, b), subject_rms_factor * rms_ema)
+    with np.errstate(invalid="ignore"):
+        tight = np.minimum(np.maximum(floor, resid_factor * np.sqrt(resid_ms[m])),
+                           np.maximum(4.0 * sigma_tight_mm + b, floor))
+        wide = (resid_ms[m] > wide_ms) & ~vch
+    base = np.where(wide, np.maximum(b, tight), base)
     unseen = np.minimum(miss[m], 10**4) * gap
     pred = np.minimum(sigma_pred_mm + growth_mm * unseen.astype(np.float64), cap_mm)
     out: FloatArray = np.sqrt(base * base + pred * pred)
@@ -839,7 +854,7 @@ def round1_rows_numpy(
 def nb_round1_rows(
     pred_markers: FloatArray, m: IntArray, base_sigma: FloatArray, any_vouched: bool, vouched: BoolArray,
     resid_ms: FloatArray, sigma_tight_mm: float, miss: IntArray, gap: int, sigma_pred_mm: float, growth_mm: float,
-    cap_mm: float,
+    cap_mm: float, rms_ema: float, subject_rms_factor: float, resid_factor: float, wide_ms: float,
 ) -> tuple[FloatArray, FloatArray]:
     """``round1_rows_numpy`` in one call."""
     k = m.shape[0]
@@ -852,12 +867,14 @@ def nb_round1_rows(
         rows[i, 1] = pred_markers[j, 1]
         rows[i, 2] = pred_markers[j, 2]
         b = base_sigma[j]
-        if any_vouched:
-            e = 0.0
-            if vouched[j]:
-                v = resid_ms[j] - st2
-                e = 0.0 if v < 0.0 else v
+        v = resid_ms[j] - st2
+        if any_vouched and vouched[j]:
+            e = 0.0 if v < 0.0 else v
             b = np.sqrt(b * b + 4.0 * e)
+        elif resid_ms[j] > wide_ms:  # as nb_tight_sigma
+            floor = max(max(sigma_tight_mm, b), subject_rms_factor * rms_ema)
+            s = max(floor, resid_factor * np.sqrt(resid_ms[j]))
+            b = max(b, min(s, max(4.0 * sigma_tight_mm + b, floor)))
         p = min(sigma_pred_mm + growth_mm * float(min(miss[j], 10**4) * gap), cap_mm)
         sig[i] = np.sqrt(b * b + p * p)
     return rows, sig

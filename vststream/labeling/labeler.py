@@ -131,6 +131,9 @@ class LabelerConfig:
     resid_factor: float = 2.5
     #: and a floor of this factor times the subject's running fit RMS.
     subject_rms_factor: float = 1.5
+    #: round 1: a marker whose residual RMS history is above this (mm: the model places it that
+    #: far off the subject's marker) is gated with at least its round-2 sigma.
+    round1_resid_mm: float = 10.0
     #: round 2 widening for markers unseen for a while (re-acquisition), per unseen frame, cap.
     reacq_growth_mm: float = 2.0
     reacq_cap_mm: float = 30.0
@@ -523,6 +526,7 @@ class Labeler:
                 parts.append(nb_round1_rows(
                     preds[i][1], m, t.base_sigma, t.any_vouched, t.vouched, t.resid_ms, cfg.sigma_tight_mm, t.miss,
                     gap, cfg.sigma_pred_mm * rate_scale * gap, cfg.sigma_growth_mm * rate_scale, cfg.sigma_cap_mm,
+                    float(t.rms_ema), cfg.subject_rms_factor, cfg.resid_factor, cfg.round1_resid_mm**2,
                 ))
             pred_rows, sig_rows = _stack(parts)
             a = assign(pred_rows, sig_rows, points, gate=cfg.gate_chi2, ratio=cfg.ambiguity_ratio, available=~claimed)

@@ -36,6 +36,7 @@ from vststream.labeling.kernels import (
     nb_round2_sigma,
     nb_round2_split,
     nb_same_labels,
+    nb_swap_due,
     nb_tight_sigma,
     nb_update_state,
     nb_valid_points,
@@ -631,6 +632,34 @@ def test_round1_gate_follows_a_high_residual_history() -> None:
     _, sig_worse = nb_round1_rows(np.zeros((5, 3)), m, base, True, vouched, worse, 3.0, miss, 1, 6.0, 3.0, 40.0,
                                   11.0, 1.5, 2.5, wide)
     assert sig_worse[3] == pytest.approx(sig[3])
+
+
+def test_swap_audit_period_backs_off_and_resets() -> None:
+    """A pair's periodic audit waits until ``next_frame`` (staggered slots of ``every`` frames
+    still apply); a marker of the pair unlabeled now, or unlabeled last frame, resets the back-off."""
+    lab = np.array([3, 7], dtype=np.int64)
+    miss = np.zeros(2, dtype=np.int64)
+    a, b = np.array([0], dtype=np.int64), np.array([1], dtype=np.int64)
+    due = np.zeros(1, dtype=bool)
+    period = np.zeros(1, dtype=np.int64)
+    nxt = np.zeros(1, dtype=np.int64)
+    assert nb_swap_due(lab, miss, a, b, due, period, nxt, 24, 24) == 0  # the base slot
+    assert nb_swap_due(lab, miss, a, b, due, period, nxt, 25, 24) == -1  # not a slot
+    period[0], nxt[0] = 48, 72  # an audit at 24 kept the labels
+    assert nb_swap_due(lab, miss, a, b, due, period, nxt, 48, 24) == -1  # a slot, but backed off
+    assert nb_swap_due(lab, miss, a, b, due, period, nxt, 72, 24) == 0
+    assert (period[0], nxt[0]) == (48, 72)  # due does not change the back-off; the labeler does
+    due[0] = True  # a chain search placed the pair: audited at once, back-off or not
+    assert nb_swap_due(lab, miss, a, b, due, period, nxt, 50, 24) == 0
+    due[0] = False
+    miss[0] = 1  # one marker was unlabeled last frame: the back-off is gone
+    assert nb_swap_due(lab, miss, a, b, due, period, nxt, 49, 24) == -1
+    assert (period[0], nxt[0]) == (0, 0)
+    miss[0] = 0
+    period[0], nxt[0] = 96, 500
+    lab[1] = -1  # unlabeled now: reset, and not due
+    assert nb_swap_due(lab, miss, a, b, due, period, nxt, 96, 24) == -1
+    assert (period[0], nxt[0]) == (0, 0)
 
 
 def test_chain_group_tests_numba_equals_numpy(skel: Skeleton) -> None:

@@ -50,3 +50,39 @@ def test_static_trial_unlabeled(vsk: str, c3d: str, min_correct: float, max_wron
         exchanged = sc.exchanged
         # the ambiguous pair is labeled the other way round, and consistently so (never half of it)
         assert exchanged >= 0.97 * min(visible[pair[0]], visible[pair[1]]), f"{c3d}: {swapped} exchanged {exchanged}"
+
+
+@pytest.mark.timeout(120)
+def test_robostatic_is_fitted_about_once_a_frame() -> None:
+    """RoboSM's CLAV sits 28 mm off its model marker on every frame of RoboStatic. It is labeled
+    in round 1 (round 2 then has no fit to redo), and the wrist pairs' audits, which the static
+    pose (forearms turned far from their mean) keeps due, back off while they change nothing.
+    Before both: 2.16 fits a frame and 46 fitted audits in the 560 frames."""
+    from vststream.commands.process import load_models, read_c3d_input
+    from vststream.labeling.processor import FrameProcessor
+
+    model = shared_data("vst/cadop-pyCGM/RoboSM.vsk")
+    trial = shared_data("c3d/cadop-pyCGM/RoboStatic.c3d")
+    subjects = load_models([str(model)])
+    inp = read_c3d_input(Path(trial), subjects, unlabeled=True, sel=None, seed=0, rate=None)
+    proc = FrameProcessor(subjects, rate_hz=inp.rate_hz)
+    solver = proc._labeler.tracks[0].solver
+    fit = solver.fit
+    calls = 0
+
+    def counted(*args: object, **kw: object) -> object:
+        nonlocal calls
+        calls += 1
+        return fit(*args, **kw)  # type: ignore[arg-type]
+
+    solver.fit = counted  # type: ignore[method-assign]
+    for f in inp.frames[:60]:  # the boot and its chain searches
+        proc.process(f)
+    calls = 0
+    audits0 = proc.stats["swap_audits"]
+    for f in inp.frames[60:]:
+        proc.process(f)
+    n = len(inp.frames) - 60
+    assert calls / n < 1.3, f"{calls / n:.2f} fits a frame"
+    assert proc.stats["swap_audits"] - audits0 <= 12
+    assert proc.stats["swaps_fixed"] == 0

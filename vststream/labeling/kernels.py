@@ -951,17 +951,24 @@ def nb_chain_groups(
 
 @njit
 def nb_swap_due(
-    lab: IntArray, miss: IntArray, pair_a: IntArray, pair_b: IntArray, due: BoolArray, frame_index: int, every: int,
+    lab: IntArray, miss: IntArray, pair_a: IntArray, pair_b: IntArray, due: BoolArray, period: IntArray,
+    next_frame: IntArray, frame_index: int, every: int,
 ) -> int:  # pragma: no cover - compiled
     """``Labeler._audit_swaps``: the first pair k (both labeled) due for its audit (periodically,
-    staggered by 5 frames per pair; flagged in ``due``; or both back after a miss: one marker coming
-    back next to its tracked partner cannot take the partner's point), or −1."""
+    staggered by 5 frames per pair, but not before ``next_frame[k]``; flagged in ``due``; or both
+    back after a miss: one marker coming back next to its tracked partner cannot take the
+    partner's point), or −1. A pair with a marker unlabeled now or last frame has its backed-off
+    period reset (``period`` 0, ``next_frame`` 0)."""
     for k in range(pair_a.shape[0]):
         a = pair_a[k]
         b = pair_b[k]
+        if lab[a] < 0 or lab[b] < 0 or miss[a] > 0 or miss[b] > 0:
+            period[k] = 0
+            next_frame[k] = 0
         if lab[a] < 0 or lab[b] < 0:
             continue
-        if (frame_index + 5 * k) % every == 0 or due[k] or (miss[a] > 0 and miss[b] > 0):
+        periodic = (frame_index + 5 * k) % every == 0 and frame_index >= next_frame[k]
+        if periodic or due[k] or (miss[a] > 0 and miss[b] > 0):
             return k
     return -1
 

@@ -196,6 +196,9 @@ class LabelerConfig:
     #: and re-scored when both come back; fit iterations of each of the two labelings.
     swap_audit_every: int = 24
     swap_iterations: int = 15
+    #: a periodic audit that fitted both labelings and kept the current one doubles that pair's
+    #: period, up to this many frames; a marker of the pair unlabeled, or an exchange, resets it.
+    swap_audit_max_every: int = 240
     #: a periodic audit fits the exchange only when the pair's joints (the current fit) are this many
     #: squared standard deviations from their mean (a forearm turned half round: about 6.5).
     swap_doubt_sd2: float = 2.0
@@ -266,6 +269,8 @@ class _Track:
     swap_due: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (P,) audit at once
     swap_a: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (P,) the pairs' markers
     swap_b: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    swap_period: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (P,) frames, 0: the base
+    swap_next: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (P,) no periodic audit before
     subtree_dofs: list[IntArray] = field(default_factory=list)  # (S,) DOFs of each segment and its descendants
     seen_frames: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (M,) frames labeled since the boot
     vouched: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (M,) placed by a chain search
@@ -365,6 +370,7 @@ class Labeler:
             "chain_searches": 0,
             "chain_searches_found": 0,
             "swaps_fixed": 0,
+            "swap_audits": 0,
         }
         self._frame_index = 0
         self._chain_ns = 0  # fit time inside this frame's chain searches (counted as solve time)
@@ -431,6 +437,8 @@ class Labeler:
             swap_due=np.zeros(len(pairs), dtype=bool),
             swap_a=np.array([a for a, _, _ in pairs], dtype=np.int64),
             swap_b=np.array([b for _, b, _ in pairs], dtype=np.int64),
+            swap_period=np.zeros(len(pairs), dtype=np.int64),
+            swap_next=np.zeros(len(pairs), dtype=np.int64),
             group_start=np.cumsum([0] + [gm.size for _, gm in groups]).astype(np.int64),
             group_members=np.concatenate([gm for _, gm in groups] + [np.zeros(0, dtype=np.int64)]).astype(np.int64),
             group_seg=np.array([sg for sg, _ in groups], dtype=np.int64),
@@ -1042,11 +1050,14 @@ class Labeler:
         both come back, but only if the current fit turns the pair's joints ``swap_doubt_sd2`` or more
         from their mean) both labelings are fitted from the segment's reference state and scored like
         chain hypotheses (``chains.score_labels``: residuals plus the joint prior); the exchange
-        replaces the current one when it scores better by ``chain_margin_mm2``. One pair per frame."""
+        replaces the current one when it scores better by ``chain_margin_mm2``. One pair per frame.
+        A periodic audit that keeps the labels doubles the pair's period (to
+        ``swap_audit_max_every``) until a marker of the pair is unlabeled or the pair exchanged."""
         cfg = self.config
         if not t.swap_pairs or cfg.swap_audit_every <= 0:
             return None
-        k = int(nb_swap_due(lab, t.miss, t.swap_a, t.swap_b, t.swap_due, self._frame_index, cfg.swap_audit_every))
+        k = int(nb_swap_due(lab, t.miss, t.swap_a, t.swap_b, t.swap_due, t.swap_period, t.swap_next,
+                            self._frame_index, cfg.swap_audit_every))
         if k >= 0:
             # due: right after a chain search placed the pair, or periodically (and when both come
             # back) if the pair's joints sit far from their mean: an exchanged pair turns its
@@ -1058,6 +1069,7 @@ class Labeler:
             if not placed and prior_cost(fit, prior, cfg.chain) < cfg.swap_doubt_sd2 * cfg.chain.prior_mm2:
                 return None  # the pair's joints sit near their mean: nothing to doubt, no fit spent
             ts = time.perf_counter_ns()
+            self.stats["swap_audits"] += 1
             q_now = np.asarray(fit.q, dtype=np.float64)
             mk = np.array([a, b], dtype=np.int64)
             it = cfg.swap_iterations
@@ -1077,7 +1089,16 @@ class Labeler:
                 lab[a], lab[b] = lab2[a], lab2[b]
                 self.stats["swaps_fixed"] += 1
                 t.jumped = True
+                t.swap_period[k] = 0
+                t.swap_next[k] = 0
                 return np.asarray(alt.q, dtype=np.float64)
+            if not placed:
+                # the labels held: this pair's next periodic audit waits twice as long (a forearm
+                # that sits turned, as in a static pose, would otherwise cost two long fits
+                # every swap_audit_every frames)
+                period = min(2 * max(int(t.swap_period[k]), cfg.swap_audit_every), max(cfg.swap_audit_max_every, 1))
+                t.swap_period[k] = period
+                t.swap_next[k] = self._frame_index + period
             return None
         return None
 
@@ -1220,6 +1241,8 @@ class Labeler:
         t.seen_frames[:] = lm
         t.vouched[:] = False
         t.any_vouched = False
+        t.swap_period[:] = 0
+        t.swap_next[:] = 0
         t.eager_until = self._frame_index + self.config.eager_frames
         t.predictor.reset(np.asarray(fit.q, dtype=np.float64), np.asarray(fit.model_markers, dtype=np.float64))
         rms = float(fit.rms_mm)

@@ -369,18 +369,25 @@ def rigid_consistency_numpy(
 
 
 @njit
+def _tight_sigma_one(base: float, resid_ms: float, rms_ema: float, sigma_tight_mm: float, subject_rms_factor: float,
+                     resid_factor: float) -> float:  # pragma: no cover - compiled
+    """One marker's round-2 sigma: from its residual history, floored by the subject's fit RMS, capped."""
+    floor = max(max(sigma_tight_mm, base), subject_rms_factor * rms_ema)
+    s = max(floor, resid_factor * np.sqrt(resid_ms))
+    return float(min(s, max(4.0 * sigma_tight_mm + base, floor)))
+
+
+@njit
 def nb_tight_sigma(
     m: IntArray, base_sigma: FloatArray, resid_ms: FloatArray, rms_ema: float, sigma_tight_mm: float,
     subject_rms_factor: float, resid_factor: float,
 ) -> FloatArray:  # pragma: no cover - compiled
-    """``Labeler._tight_sigma`` for the markers m: the round-2 sigma from each marker's residual
-    history, floored by the subject's fit RMS, capped."""
+    """``Labeler._tight_sigma`` for the markers m (``_tight_sigma_one`` each)."""
     out = np.empty(m.shape[0])
     for i in range(m.shape[0]):
         k = m[i]
-        floor = max(max(sigma_tight_mm, base_sigma[k]), subject_rms_factor * rms_ema)
-        s = max(floor, resid_factor * np.sqrt(resid_ms[k]))
-        out[i] = min(s, max(4.0 * sigma_tight_mm + base_sigma[k], floor))
+        out[i] = _tight_sigma_one(base_sigma[k], resid_ms[k], rms_ema, sigma_tight_mm, subject_rms_factor,
+                                  resid_factor)
     return out
 
 
@@ -838,10 +845,9 @@ def round1_rows_numpy(
         vch = vouched[m]
         excess = np.where(vch, np.maximum(v, 0.0), 0.0)
         base = np.sqrt(b**2 + 4.0 * excess)
-    floor = np.maximum(np.maximum(sigma_tight_mm, b), subject_rms_factor * rms_ema)
+    tight = nb_tight_sigma(np.ascontiguousarray(m, dtype=np.int64), base_sigma, resid_ms, rms_ema, sigma_tight_mm,
+                           subject_rms_factor, resid_factor)
     with np.errstate(invalid="ignore"):
-        tight = np.minimum(np.maximum(floor, resid_factor * np.sqrt(resid_ms[m])),
-                           np.maximum(4.0 * sigma_tight_mm + b, floor))
         wide = (resid_ms[m] > wide_ms) & ~vch
     base = np.where(wide, np.maximum(b, tight), base)
     unseen = np.minimum(miss[m], 10**4) * gap
@@ -871,10 +877,8 @@ def nb_round1_rows(
         if any_vouched and vouched[j]:
             e = 0.0 if v < 0.0 else v
             b = np.sqrt(b * b + 4.0 * e)
-        elif resid_ms[j] > wide_ms:  # as nb_tight_sigma
-            floor = max(max(sigma_tight_mm, b), subject_rms_factor * rms_ema)
-            s = max(floor, resid_factor * np.sqrt(resid_ms[j]))
-            b = max(b, min(s, max(4.0 * sigma_tight_mm + b, floor)))
+        elif resid_ms[j] > wide_ms:
+            b = max(b, _tight_sigma_one(b, resid_ms[j], rms_ema, sigma_tight_mm, subject_rms_factor, resid_factor))
         p = min(sigma_pred_mm + growth_mm * float(min(miss[j], 10**4) * gap), cap_mm)
         sig[i] = np.sqrt(b * b + p * p)
     return rows, sig
@@ -962,10 +966,11 @@ def nb_swap_due(
     for k in range(pair_a.shape[0]):
         a = pair_a[k]
         b = pair_b[k]
-        if lab[a] < 0 or lab[b] < 0 or miss[a] > 0 or miss[b] > 0:
+        unlabeled = lab[a] < 0 or lab[b] < 0
+        if unlabeled or miss[a] > 0 or miss[b] > 0:
             period[k] = 0
             next_frame[k] = 0
-        if lab[a] < 0 or lab[b] < 0:
+        if unlabeled:
             continue
         periodic = (frame_index + 5 * k) % every == 0 and frame_index >= next_frame[k]
         if periodic or due[k] or (miss[a] > 0 and miss[b] > 0):

@@ -17,6 +17,7 @@ from vststream.errors import CalibrationError
 from vststream.kinematics import Skeleton, compile, forward
 from vststream.sources.c3d import read_c3d
 from vststream.template import TemplateModel, load, load_demo, parse_bytes
+from vststream.template.symmetry import model_pair_warnings
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -54,7 +55,9 @@ def test_writer_round_trip_of_every_real_file(rel: str) -> None:
     data = write_vsk(model, model.parameter_values())
     back = parse_bytes(data, Path(rel).name)
     assert back.layout.value == "nexus2" and back.version == "3.2"
-    assert back.warnings == ()
+    # the writer adds no warning: what is left is the content's own (Sample_SM's exchanged wrist pair)
+    assert back.warnings == tuple(model_pair_warnings(back))
+    assert len(back.warnings) == len(model_pair_warnings(model))
     _same_skeleton(compile(model), compile(back))
     # the expressions survive: every symbolic joint offset and marker position is still symbolic
     for s0, s1 in zip(model.segments, back.segments, strict=True):

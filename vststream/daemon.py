@@ -78,12 +78,15 @@ def load_subjects(models: Sequence[str], templates: dict[str, Any] | None = None
     ``templates``, when given, receives subject name -> template model (for calibration).
     """
     from vststream import kinematics, template
+    from vststream.template.symmetry import model_pair_warnings
 
     out: list[Subject] = []
     seen: dict[str, int] = {}
     for m in models:
         model = template.load_spec(m)
         skel = kinematics.compile(model)
+        for msg in model_pair_warnings(model):
+            log.warning("model %s: %s", m, msg)
         # the same model twice (two people in one suit size) gets numbered names, as in the
         # simulator: Demo, Demo2
         base = skel.name or "Subject"

@@ -90,6 +90,7 @@ def _frames_slice(text: str | None, n: int) -> slice:
 def load_models(paths: list[str]) -> list[tuple[str, Skeleton]]:
     from vststream.kinematics import compile as compile_model
     from vststream.template import DEMO_SPEC, load_spec
+    from vststream.template.symmetry import model_pair_warnings
 
     if len(paths) > MAX_MODELS:
         raise ProcessError(f"{len(paths)} models is over the limit of {MAX_MODELS}")
@@ -100,7 +101,10 @@ def load_models(paths: list[str]) -> list[tuple[str, Skeleton]]:
         if p.strip().lower() != DEMO_SPEC and not path.is_file():
             what = "is a directory, not a model file" if path.is_dir() else "does not exist"
             raise ProcessError(f"model {p!r} {what}")
-        skel = compile_model(load_spec(p))
+        model = load_spec(p)
+        skel = compile_model(model)
+        for msg in model_pair_warnings(model):  # what makes its labels disagree with a trial: said once
+            print(f"vststream process: model {p}: {msg}", file=sys.stderr)
         base = skel.name or path.stem
         name = base
         k = 2

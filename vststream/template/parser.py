@@ -51,6 +51,7 @@ from vststream.template.model import (
     Vec,
     check_model_names,
 )
+from vststream.template.symmetry import model_pair_warnings
 
 #: Largest template accepted, checked before parsing (the largest real file is ~82 KB).
 MAX_TEMPLATE_BYTES = 16 * 1024 * 1024
@@ -224,6 +225,7 @@ class _Parser:
         self._stale_values(params, values)
         model = self._prefer_symbolic(model, values)
         self._check_resolves(model, values)
+        self._check_symmetry(model, values)
         return dataclasses.replace(model, warnings=tuple(self.warnings))
 
     def _refuse_entities(self, root: etree._Element) -> None:
@@ -622,6 +624,10 @@ class _Parser:
                     )
             marks.append(m)
         return dataclasses.replace(model, segments=tuple(segs), markers=tuple(marks))
+
+    def _check_symmetry(self, model: TemplateModel, values: dict[str, float]) -> None:
+        """Warn about a left/right marker pair placed the other way round (``symmetry``)."""
+        self.warnings.extend(model_pair_warnings(model, values))
 
     def _eval(self, model: TemplateModel, vec: Vec, what: str, line: int | None, values: dict[str, float]) -> tuple[float, ...]:
         return model.resolve(vec, values, what=what, line=line)

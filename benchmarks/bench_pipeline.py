@@ -4,6 +4,7 @@
     python benchmarks/bench_pipeline.py --frames 5000
     python benchmarks/bench_pipeline.py --subjects 1 --gap-ms 3.5 --gap sleep   # paced: idle 3.5 ms before each frame
     python benchmarks/bench_pipeline.py --subjects 1 --gap-ms 3.5 --gap spin    # the same gap, busy-waited
+    python benchmarks/bench_pipeline.py --subjects 1 --gap-ms 3.5 --gap sleep-spin --spin-ms 0.5   # its last 0.5 ms spun
     python benchmarks/bench_pipeline.py --subjects 1 --rate 1000 --labeler-rate 240   # 1 000 Hz, labeler told 240
 
 Frames come from the simulator's target scenario (1 mm noise, 10 % bursty occlusion, 5 ghosts per
@@ -17,7 +18,8 @@ machine the wall figures carry other processes' load; the CPU figures are what o
 ``--gap-ms`` paces the frames as a live stream does: before each timed frame the thread sleeps
 (``--gap sleep``, the CPU may go idle, as a daemon waiting for its next datagram) or busy-waits
 (``--gap spin``, as with ``pipeline.busy_poll``) that long. Comparing the two shows what idling
-between frames costs on this machine (docs/latency.md).
+between frames costs on this machine (docs/latency.md). ``--gap sleep-spin`` sleeps and then
+busy-waits the last ``--spin-ms`` of the gap, as a loop that woke just before each frame would.
 
 ``--rate`` simulates another capture rate; ``--labeler-rate`` gives the labeler a rate of its own
 (default: the simulation's; ``follow``: measured from the frames, as the daemon does).
@@ -53,19 +55,22 @@ def _frames(n_subjects: int, frames: int, seed: int, rate_hz: float) -> list:
     return [skel, list(first.subject_names), [sim.frame(i).to_marker_frame() for i in range(frames)]]
 
 
-def _pause(gap_s: float, mode: str) -> None:
+def _pause(gap_s: float, mode: str, spin_s: float = 0.0) -> None:
     if gap_s <= 0:
         return
     if mode == "sleep":
         time.sleep(gap_s)
         return
     end = time.perf_counter() + gap_s
+    if mode == "sleep-spin" and gap_s > spin_s:
+        time.sleep(gap_s - spin_s)
     while time.perf_counter() < end:
         pass
 
 
 def bench(n_subjects: int, frames: int, warmup: int, repeats: int, seed: int, gap_s: float = 0.0,
-          gap_mode: str = "sleep", rate_hz: float = 240.0, labeler_rate: str | None = None) -> dict[str, float]:
+          gap_mode: str = "sleep", rate_hz: float = 240.0, labeler_rate: str | None = None,
+          spin_s: float = 0.0) -> dict[str, float]:
     skel, names, mfs = _frames(n_subjects, frames + warmup, seed, rate_hz)
     lab_rate = None if labeler_rate == "follow" else float(labeler_rate) if labeler_rate else rate_hz
     runs = []
@@ -78,7 +83,7 @@ def bench(n_subjects: int, frames: int, warmup: int, repeats: int, seed: int, ga
         lab = np.empty(frames)
         sol = np.empty(frames)
         for i, f in enumerate(mfs[warmup:]):
-            _pause(gap_s, gap_mode)
+            _pause(gap_s, gap_mode, spin_s)
             c0 = time.thread_time_ns()
             t0 = time.perf_counter_ns()
             pf = proc.process(f)
@@ -110,20 +115,23 @@ def main() -> int:
     ap.add_argument("--subjects", default="1,2,4")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--gap-ms", type=float, default=0.0, help="pause before each timed frame (ms)")
-    ap.add_argument("--gap", choices=["sleep", "spin"], default="sleep", help="how the pause is spent")
+    ap.add_argument("--gap", choices=["sleep", "spin", "sleep-spin"], default="sleep",
+                    help="how the pause is spent (sleep-spin: sleep, then busy-wait its last --spin-ms)")
+    ap.add_argument("--spin-ms", type=float, default=0.5, help="with --gap sleep-spin: the busy-waited end of the pause")
     ap.add_argument("--rate", type=float, default=240.0, help="capture rate of the simulation (Hz)")
     ap.add_argument("--labeler-rate", default=None,
                     help="the labeler's rate: Hz, or 'follow' (measured from the frames, as the daemon does)")
     args = ap.parse_args()
     print(f"cpu count {os.cpu_count()}, load average {os.getloadavg()[0]:.2f}, frames {args.frames} x {args.repeats} repeats"
           + (f", {args.gap_ms} ms {args.gap} before each frame" if args.gap_ms > 0 else ", back to back")
+          + (f" (the last {args.spin_ms} ms spun)" if args.gap == "sleep-spin" else "")
           + f", {args.rate:g} Hz, labeler at {args.labeler_rate or args.rate}")
     print("wall = elapsed time (includes other processes on a shared machine); cpu = this thread's CPU time")
     print("subjects markers | frames/s wall | frames/s cpu | process() wall p50/p99 us | cpu p50/p99 us"
           " | label p50/p99 us | solve p50/p99 us | tracking")
     for ns in (int(x) for x in args.subjects.split(",")):
         r = bench(ns, args.frames, args.warmup, args.repeats, args.seed, args.gap_ms / 1000.0, args.gap, args.rate,
-                  args.labeler_rate)
+                  args.labeler_rate, args.spin_ms / 1000.0)
         print(f"{int(r['subjects']):8d} {int(r['markers']):7d} | {r['fps']:13.0f} | {r['cpu_fps']:12.0f}"
               f" | {r['wall_p50']:7.0f} / {r['wall_p99']:6.0f} | {r['cpu_p50']:6.0f} / {r['cpu_p99']:6.0f}"
               f" | {r['label_p50']:6.0f} / {r['label_p99']:6.0f} | {r['solve_p50']:6.0f} / {r['solve_p99']:6.0f}"

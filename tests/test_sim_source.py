@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,7 +15,7 @@ from vststream.frames import NO_ID, MarkerFrame
 from vststream.sim import Simulator, load_model
 from vststream.sources.base import SourceUrl
 from vststream.sources.registry import list_sources, open_source
-from vststream.sources.sim import SimSource, config_from_url
+from vststream.sources.sim import SimSource, config_from_url, simulate_served
 
 N_FRAMES = 2000
 
@@ -130,3 +131,51 @@ async def test_dropped_camera_frames_leave_gaps_in_the_frame_numbers() -> None:
     numbers = [f.frame for f in got]
     assert 400 < len(got) < 480 and numbers == sorted(set(numbers)) and numbers[-1] < 500
     assert counters["dropped"] == 0  # not the source's own drops
+
+
+# ------------------------------------------------- a sim:// source simulates the served models
+
+
+@pytest.mark.parametrize(("url", "models", "want"), [
+    ("sim://", ["/m/X.vsk"], "sim://?model=/m/X.vsk"),
+    ("sim://?ghosts=2", ["/m/X.vsk", "demo"], "sim://?ghosts=2&model=/m/X.vsk,demo"),
+    ("sim://?", ["/m/a b.vsk"], "sim://?model=/m/a%20b.vsk"),
+    ("sim://?model=demo", ["/m/X.vsk"], "sim://?model=demo"),  # the URL's own model stands
+    ("sim://", ["demo"], "sim://"),
+    ("sim://", ["DEMO", "demo"], "sim://"),
+    ("sim://", ["/m/a,b.vsk"], "sim://"),  # a comma cannot be said in the key
+    ("udp://127.0.0.1:9000", ["/m/X.vsk"], "udp://127.0.0.1:9000"),
+])
+def test_simulate_served(url: str, models: list[str], want: str) -> None:
+    assert simulate_served(url, models) == want
+
+
+def test_serve_with_a_model_simulates_that_model(tmp_path: Path) -> None:
+    """``vststream serve --model Other.vst`` with the default source: the simulator walks Other, the
+    subject the daemon tracks, not the demo model (which it would never find); with
+    ``merge = "per-subject"`` each sim source walks its own subject's model."""
+    from vststream import config
+    from vststream.daemon import Daemon, load_subjects
+    from vststream.template import demo_bytes
+
+    other = tmp_path / "Other.vst"
+    other.write_bytes(demo_bytes())
+    cfg = config.build(environ={}, cli={"": {"models": [str(other)]}})
+    daemon = Daemon(cfg)
+    (url,) = daemon.source_urls(load_subjects([str(other)]))
+    assert url == f"sim://?model={other}"
+
+    async def subjects_of(u: str) -> tuple[str, ...]:
+        src = open_source(u)
+        await src.open()
+        try:
+            assert isinstance(src, SimSource)
+            return src.sim.subject_names if src.sim is not None else ()
+        finally:
+            await src.close()
+
+    assert asyncio.run(subjects_of(url)) == ("Other",)
+    two = config.build(environ={}, cli={"": {"models": [str(other), "demo"], "sources": ["sim://", "sim://?x=900"]},
+                                        "pipeline": {"merge": "per-subject"}})
+    urls = Daemon(two).source_urls(load_subjects([str(other), "demo"]))
+    assert urls == [f"sim://?model={other}", "sim://?x=900"]

@@ -323,8 +323,19 @@ class Daemon:
             return remote
         return self.processor_factory(subjects)
 
-    def _build_pipeline(self, subjects: Sequence[Subject]) -> Pipeline:
+    def source_urls(self, subjects: Sequence[Subject]) -> list[str]:
+        """The configured source URLs; a ``sim://`` one that names no model simulates the served
+        models (all of them; with ``merge = "per-subject"``, source i the model of subject i)."""
+        from vststream.sources.sim import simulate_served
+
         urls: list[str] = list(self.cfg.get("", "sources"))
+        models: list[str] = list(self.cfg.get("", "models"))
+        if self.cfg.get("pipeline", "merge") == "per-subject" and len(models) == len(urls) == len(subjects):
+            return [simulate_served(u, [m]) for u, m in zip(urls, models, strict=True)]
+        return [simulate_served(u, models) for u in urls]
+
+    def _build_pipeline(self, subjects: Sequence[Subject]) -> Pipeline:
+        urls = self.source_urls(subjects)
         slots = [SourceSlot(url=u, factory=self.source_factory(u)) for u in urls]
         if self.cfg.get("pipeline", "merge") == "per-subject":
             routes = [Route(sources=(i,), processor=self._processor([s])) for i, s in enumerate(subjects)]
@@ -562,7 +573,7 @@ class Daemon:
 
     def _announce(self, subjects: Sequence[Subject]) -> None:
         names = ", ".join(s.name for s in subjects)
-        srcs = ", ".join(self.cfg.get("", "sources"))
+        srcs = ", ".join(self.source_urls(subjects))
         self.announce(f"vststream: subjects {names}; sources {srcs}")
         if self.websocket is not None:
             url = self.websocket.url

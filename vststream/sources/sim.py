@@ -10,6 +10,10 @@ override), ``scenario``, ``rate`` (Hz), ``frames`` (end after N; default endless
 ``drop`` (fraction of frames the simulated camera system drops), ``realtime`` (1 = paced to the rate, the default; 0 = as fast as the reader takes them),
 ``ids`` (1 = send marker ids, as a labeled source would).
 
+A ``sim://`` source that names no model simulates the models the daemon serves
+(``simulate_served``): ``vststream serve --model X.vsk`` with the default source walks X, not the
+demo model.
+
 Real-time pacing sleeps to absolute deadlines (start + i / rate), so the rate does not drift;
 a reader that falls more than ``MAX_LAG_S`` behind skips the frames it missed, as it would
 with a live camera system, and they are counted as dropped.
@@ -21,13 +25,16 @@ import asyncio
 import logging
 import math
 import time
+from collections.abc import Sequence
 from typing import Any, ClassVar
+from urllib.parse import quote
 
 from vststream.errors import ConfigError, SourceError, TemplateError
 from vststream.frames import MarkerFrame, now_us
 from vststream.sim import PRESETS, SimConfig, Simulator
 from vststream.sim.models import load_model
 from vststream.sources.base import Source, SourceInfo, SourceUrl
+from vststream.template import DEMO_SPEC
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +56,26 @@ _FLOAT_KEYS = {
 }
 _INT_KEYS = {"ghosts": "ghosts", "ghosts_near": "ghosts_near", "reflections": "reflections", "seed": "seed", "frames": "frames", "subjects": "subjects"}
 _KNOWN = {*_FLOAT_KEYS, *_INT_KEYS, "model", "preset", "scenario", "occlusion_mode", "shuffle", "realtime", "ids", "x", "y"}
+
+
+def simulate_served(url: str, models: Sequence[str]) -> str:
+    """``url`` with ``model=`` the served ``models`` when it is a ``sim://`` URL naming none.
+
+    Other URLs, a ``sim://`` URL with its own ``model`` and the demo model alone come back as they
+    are, and so does a model path with a comma in it (the key separates models by commas)."""
+    if not url.strip().lower().startswith("sim:"):
+        return url
+    try:
+        parsed = SourceUrl.parse(url)
+    except SourceError:
+        return url  # the source reports it when it opens
+    if "model" in parsed.query or not models or any("," in m for m in models):
+        return url
+    if all(m.strip().lower() == DEMO_SPEC for m in models):
+        return url
+    base, sep, query = url.partition("?")
+    value = quote(",".join(models), safe="/,:")
+    return f"{base}?{query}&model={value}" if sep and query else f"{base}?model={value}"
 
 
 def config_from_url(url: SourceUrl) -> SimConfig:

@@ -83,3 +83,46 @@ def test_clean_walk_is_fully_labeled_after_the_boot_for_other_seeds(demo: Skelet
         proc.process(f.to_marker_frame())
         labels.append(proc.last_labels[0].copy())
     assert _bad_frames(demo, labels, sim) == {}
+
+
+def test_a_pelvis_lost_under_a_free_thorax_is_found_again(real_robo: Skeleton) -> None:
+    """RoboSM (a PiG subject file: Thorax and Head joined to the Pelvis by Free joints) walking,
+    its pelvis and legs hidden for 0.5 s. The thorax does not place a Free-jointed parent, so the
+    fit let the pelvis drift, and the pelvis and legs were never found again: 17 of 35 markers
+    labeled to the end (seen in the daemon on a slow machine, after frames dropped during the
+    boot). A root left unplaced for ``root_lost_reinit_s`` now re-initialises the subject."""
+    skel = real_robo
+    sim = Simulator([("RoboSM", skel)], SimConfig(scenario="walk", rate_hz=RATE_HZ, noise_mm=1.0, occlusion=0.0,
+                                                  ghosts=0, seed=2))
+    low = [i for i, n in enumerate(skel.segment_names) if n == "Pelvis" or any(k in n for k in ("Femur", "Tibia", "Foot"))]
+    hidden = np.flatnonzero(np.isin(skel.marker_segment, low))
+    proc = FrameProcessor([("RoboSM", skel)], rate_hz=RATE_HZ)
+    a, b, n = 600, 720, 1440
+    labels: list[np.ndarray] = []
+    for i in range(n):
+        f = sim.frame(i)
+        mf = f.to_marker_frame()
+        if a <= i < b:
+            keep = ~np.isin(f.point_marker, hidden)
+            mf = MarkerFrame.create(mf.points[keep], frame=mf.frame, t_capture_us=mf.t_capture_us)
+        proc.process(mf)
+        labels.append(proc.last_labels[0].copy())
+    assert proc.stats["root_reinits"] == 1
+    # 0.5 s after the re-initialisation (1 s after the pelvis went), every marker is right again
+    names = list(skel.marker_names)
+    bad: dict[str, int] = {}
+    for i in range(b + 240 + 120, n):
+        f = sim.frame(i)
+        want = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)
+        for m in np.flatnonzero(labels[i] != want):
+            bad[names[int(m)]] = bad.get(names[int(m)], 0) + 1
+    assert bad == {}, bad
+    assert proc.stats["errors"] == 0
+
+
+@pytest.fixture(scope="module")
+def real_robo() -> Skeleton:
+    from tests.conftest import shared_data
+    from vststream.template import load
+
+    return compile_model(load(shared_data("vst/cadop-pyCGM/RoboSM.vsk")))

@@ -49,7 +49,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from vststream.kinematics.tree import Skeleton
+from vststream.kinematics.tree import JointType, Skeleton
 from vststream.labeling.assign import CHI2_3_999, assign
 from vststream.labeling.boot import BootConfig, SolverLike, boot, free_root
 from vststream.labeling.chains import (
@@ -168,6 +168,12 @@ class LabelerConfig:
     #: re-initialise a subject with fewer than this fraction of markers labeled for this long.
     reinit_fraction: float = 0.25
     reinit_after_s: float = 0.25
+    #: ... and one whose root segment (the pelvis) has been unplaced this long (s): no label on it,
+    #: nor on a segment joined to it without a Free joint (the legs; the demo's Ball-jointed
+    #: thorax). A pelvis under a Free-jointed thorax (PiG subject files) is not placed by the
+    #: thorax, so once it and the legs are lost they are never found again about where the fit
+    #: holds them, however well the thorax and arms track. The boot finds the whole subject again.
+    root_lost_reinit_s: float = 1.0
     #: retry interval of a failed boot (s), doubling with every failed attempt up to boot_retry_max_s.
     boot_retry_s: float = 0.02
     boot_retry_max_s: float = 0.25
@@ -243,6 +249,9 @@ class _Track:
     seg_lost: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     fit: Any = None
     bad_frames: int = 0
+    #: markers on a root segment, and on segments joined to it without a Free joint (which place it)
+    root_markers: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    root_lost_frames: int = 0  # frames in a row with none of them labeled
     next_boot_frame: int = -(10**9)
     booted_once: bool = False
     seg_mask: BoolArray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))  # (S, M)
@@ -297,6 +306,18 @@ def _base_sigma(skel: Skeleton, floor: float) -> FloatArray:
     # Vicon COVARIANCE entries are often normalised (1 = default); treat them as mm² over the floor.
     out: FloatArray = np.maximum(np.sqrt(tr), floor)
     return out
+
+
+def _root_placing_markers(skel: Skeleton) -> IntArray:
+    """Markers whose labels place a root segment: on the root, or on a segment whose joints up to
+    the root are none of them Free (a Free joint's translation lets the root sit anywhere)."""
+    placed = np.zeros(skel.n_segments, dtype=bool)
+    for s in range(skel.n_segments):
+        a = s
+        while skel.parent[a] >= 0 and int(skel.joint_type[a]) != int(JointType.FREE):
+            a = int(skel.parent[a])
+        placed[s] = skel.parent[a] < 0
+    return np.flatnonzero(placed[skel.marker_segment]).astype(np.int64)
 
 
 def _subtree_dofs(skel: Skeleton) -> list[IntArray]:
@@ -359,6 +380,7 @@ class Labeler:
             "lost_events": 0,
             "reacquisitions": 0,
             "reinits": 0,
+            "root_reinits": 0,
             "wrong_ids": 0,
             "rejected": 0,
             "absurd_points": 0,
@@ -426,6 +448,7 @@ class Labeler:
             seg_mask=seg_mask,
             has_markers=seg_mask.any(axis=1),
             groups=groups,
+            root_markers=_root_placing_markers(skel),
             group_parent=group_parents(skel, groups),
             chain_next=np.zeros(len(groups), dtype=np.int64),
             chain_fail=np.zeros(len(groups), dtype=np.int64),
@@ -688,10 +711,18 @@ class Labeler:
                 t.bad_frames += 1
             else:
                 t.bad_frames = 0
-            if t.bad_frames > cfg.reinit_after_s * cfg.rate_hz:
+            if t.root_markers.size and not lm[t.root_markers].any():
+                t.root_lost_frames += 1
+            else:
+                t.root_lost_frames = 0
+            root_lost = t.root_lost_frames > cfg.root_lost_reinit_s * cfg.rate_hz
+            if t.bad_frames > cfg.reinit_after_s * cfg.rate_hz or root_lost:
                 t.status = BOOTING
                 t.bad_frames = 0
+                t.root_lost_frames = 0
                 self.stats["reinits"] += 1
+                if root_lost:
+                    self.stats["root_reinits"] += 1
         # ---- boot / re-initialise the others from the free points
         for i, t in enumerate(self.tracks):
             if t.status == TRACKING:
@@ -1230,6 +1261,7 @@ class Labeler:
     def _start_tracking(self, t: _Track, lab: IntArray, fit: Any) -> None:
         t.status = TRACKING
         t.bad_frames = 0
+        t.root_lost_frames = 0
         t.fit = fit
         lm = lab >= 0
         t.miss[:] = np.where(lm, 0, 10**6)

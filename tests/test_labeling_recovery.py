@@ -126,3 +126,31 @@ def real_robo() -> Skeleton:
     from vststream.template import load
 
     return compile_model(load(shared_data("vst/cadop-pyCGM/RoboSM.vsk")))
+
+
+def test_a_subject_stuck_in_a_partial_labeling_boots_again(real_robo: Skeleton) -> None:
+    """RoboSM walking, with bursts of 5-60 frames dropped in its first 2.5 s (a daemon that fell
+    behind on a slow machine). Seed 9 of that stream left the subject with 18 of its 35 markers
+    labeled (thorax and arms) to the end, the other 17 in view and claimed by nobody, its pelvis
+    placed by two markers. It now boots again (``stuck_reinits``) and every marker is right."""
+    skel = real_robo
+    sim = Simulator([("RoboSM", skel)], SimConfig(scenario="walk", rate_hz=RATE_HZ, noise_mm=1.0, occlusion=0.0,
+                                                  ghosts=0, seed=9))
+    rng = np.random.default_rng(9)
+    proc = FrameProcessor([("RoboSM", skel)], rate_hz=RATE_HZ)
+    names = list(skel.marker_names)
+    bad: dict[str, int] = {}
+    i = 0
+    while i < 1600:
+        if 60 < i < 600 and rng.random() < 0.04:
+            i += int(rng.integers(5, 60))  # a burst of dropped frames
+        f = sim.frame(i)
+        proc.process(f.to_marker_frame())
+        if i >= 1100:
+            want = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)
+            for m in np.flatnonzero(proc.last_labels[0] != want):
+                bad[names[int(m)]] = bad.get(names[int(m)], 0) + 1
+        i += 1
+    assert proc.stats["stuck_reinits"] >= 1
+    assert bad == {}, bad
+    assert proc.stats["errors"] == 0

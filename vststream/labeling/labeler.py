@@ -174,6 +174,13 @@ class LabelerConfig:
     #: thorax, so once it and the legs are lost they are never found again about where the fit
     #: holds them, however well the thorax and arms track. The boot finds the whole subject again.
     root_lost_reinit_s: float = 1.0
+    #: ... and one with fewer than stuck_fraction of its markers labeled while at least
+    #: max(stuck_free_min, stuck_free_ratio × its unlabeled markers) valid points are claimed by
+    #: nobody, for stuck_reinit_s: its markers are there to see, and it does not find them.
+    stuck_fraction: float = 0.6
+    stuck_free_min: int = 8
+    stuck_free_ratio: float = 0.75
+    stuck_reinit_s: float = 1.0
     #: retry interval of a failed boot (s), doubling with every failed attempt up to boot_retry_max_s.
     boot_retry_s: float = 0.02
     boot_retry_max_s: float = 0.25
@@ -252,6 +259,7 @@ class _Track:
     #: markers on a root segment, and on segments joined to it without a Free joint (which place it)
     root_markers: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     root_lost_frames: int = 0  # frames in a row with none of them labeled
+    stuck_frames: int = 0  # frames in a row stuck in a partial labeling (``LabelerConfig.stuck_fraction``)
     next_boot_frame: int = -(10**9)
     booted_once: bool = False
     seg_mask: BoolArray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))  # (S, M)
@@ -381,6 +389,7 @@ class Labeler:
             "reacquisitions": 0,
             "reinits": 0,
             "root_reinits": 0,
+            "stuck_reinits": 0,
             "wrong_ids": 0,
             "rejected": 0,
             "absurd_points": 0,
@@ -723,6 +732,26 @@ class Labeler:
                 self.stats["reinits"] += 1
                 if root_lost:
                     self.stats["root_reinits"] += 1
+        # a subject that leaves many visible points unclaimed while most of its markers are unlabeled
+        # is stuck in a partial labeling no search gets out of: it boots again
+        n_free = int(np.count_nonzero(~claimed))
+        for i in tracked:
+            t = self.tracks[i]
+            if t.status != TRACKING:
+                continue
+            n_un = int(np.count_nonzero(labels[i] < 0))
+            if (n_un > (1.0 - cfg.stuck_fraction) * labels[i].size
+                    and n_free >= max(cfg.stuck_free_min, cfg.stuck_free_ratio * n_un)):
+                t.stuck_frames += 1
+            else:
+                t.stuck_frames = 0
+            if t.stuck_frames > cfg.stuck_reinit_s * cfg.rate_hz:
+                t.status = BOOTING
+                t.bad_frames = 0
+                t.root_lost_frames = 0
+                t.stuck_frames = 0
+                self.stats["reinits"] += 1
+                self.stats["stuck_reinits"] += 1
         # ---- boot / re-initialise the others from the free points
         for i, t in enumerate(self.tracks):
             if t.status == TRACKING:
@@ -1262,6 +1291,7 @@ class Labeler:
         t.status = TRACKING
         t.bad_frames = 0
         t.root_lost_frames = 0
+        t.stuck_frames = 0
         t.fit = fit
         lm = lab >= 0
         t.miss[:] = np.where(lm, 0, 10**6)

@@ -308,18 +308,20 @@ async def test_stale_frames_are_dropped_unprocessed_and_a_clock_jump_is_followed
     assert got == list(range(40))
     assert reg.get("vststream_stale_dropped_total") == 0
     # from frame 10 on, the capture clock is 5 s behind for good, the frames come one at a time:
-    # nothing newer is ever waiting, so none is dropped
+    # nothing newer is ever waiting, so none is dropped. 25 ms apart, so that "one at a time" holds
+    # on a slow, shared machine too (4 ms apart, a loop held up 4 ms once had two frames waiting,
+    # and dropped the older as it should)
     out = Collect()
     reg = Registry()
     pipe = Pipeline(
         sources=[SourceSlot(url="list://a", factory=lambda: LaggingSource(
-            100, lambda i: 5_000_000 if i >= 10 else 0, lambda i: 0.004))],
+            100, lambda i: 5_000_000 if i >= 10 else 0, lambda i: 0.025))],
         routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))], publishers=[out], metrics=reg,
         restart_sources=False,
     )
     await _run(pipe, 0.8)
     frames = [f.frame for f in out.frames]
-    assert len(frames) > 50 and frames == list(range(len(frames)))
+    assert len(frames) > 20 and frames == list(range(len(frames)))
     assert reg.get("vststream_stale_dropped_total") == 0
 
 

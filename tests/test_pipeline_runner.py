@@ -281,13 +281,14 @@ class LaggingSource(ListSource):
 
 
 async def _stalled_stream(mode: str, stale_after_us: int = STALE_AFTER_US) -> tuple[list[int], Registry]:
-    """40 frames 3 ms apart, but 20..29 come at once, 100 ms late (they waited in a socket
-    buffer): the frame numbers published, and the metrics."""
+    """40 frames 10 ms apart, but 20..29 come at once, 100 ms late (they waited in a socket
+    buffer): the frame numbers published, and the metrics. (3 ms apart, a loop held up 3 ms on a
+    slow, shared machine once had two fresh frames waiting and rightly kept only the newer.)"""
     out = Collect()
     reg = Registry()
     pipe = Pipeline(
         sources=[SourceSlot(url="list://a", factory=lambda: LaggingSource(
-            40, lambda i: 100_000 if 20 <= i < 30 else 0, lambda i: 0 if 20 < i < 30 else 0.003))],
+            40, lambda i: 100_000 if 20 <= i < 30 else 0, lambda i: 0 if 20 < i < 30 else 0.010))],
         routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))], publishers=[out], metrics=reg,
         restart_sources=False, processing=mode, stale_after_us=stale_after_us,
     )
@@ -498,7 +499,7 @@ async def test_serial_and_can_frames_are_processed_in_their_callback() -> None:
         await asyncio.sleep(0.1)
         for i in range(40):
             os.write(master, serial_stream.encode_serial(vstm.encode(pts, frame=i, t_capture_us=now_us())))
-            await asyncio.sleep(0.004)
+            await asyncio.sleep(0.012)  # one frame at a time, on a slow machine too
 
     try:
         for mode in ("inline", "thread"):
@@ -520,7 +521,7 @@ async def test_serial_and_can_frames_are_processed_in_their_callback() -> None:
             for i in range(40):
                 for aid, data in can_frames.encode_can(pts, frame=i, t_capture_us=now_us()):
                     tx.send(can.Message(arbitration_id=aid, data=data, is_extended_id=True))
-                await asyncio.sleep(0.004)
+                await asyncio.sleep(0.012)  # one frame at a time, on a slow machine too
         finally:
             tx.shutdown()
 

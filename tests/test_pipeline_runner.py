@@ -127,7 +127,7 @@ async def test_slow_processor_gets_the_latest_frame_and_drops_are_counted() -> N
 async def test_two_sources_merged_by_capture_time() -> None:
     out = Collect()
     proc = EchoProcessor(SKEL)
-    a, b = ListSource(_frames(20, "a"), gap_s=0.005), ListSource(_frames(20, "b"), gap_s=0.005)
+    a, b = ListSource(_frames(20, "a"), gap_s=0.015), ListSource(_frames(20, "b"), gap_s=0.015)
     pipe = Pipeline(
         sources=[SourceSlot(url="list://a", factory=lambda: a), SourceSlot(url="list://b", factory=lambda: b)],
         routes=[Route(sources=(0, 1), processor=proc)], publishers=[out], metrics=Registry(), restart_sources=False,

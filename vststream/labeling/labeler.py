@@ -726,12 +726,7 @@ class Labeler:
                 t.root_lost_frames = 0
             root_lost = t.root_lost_frames > cfg.root_lost_reinit_s * cfg.rate_hz
             if t.bad_frames > cfg.reinit_after_s * cfg.rate_hz or root_lost:
-                t.status = BOOTING
-                t.bad_frames = 0
-                t.root_lost_frames = 0
-                self.stats["reinits"] += 1
-                if root_lost:
-                    self.stats["root_reinits"] += 1
+                self._reinit(t, "root_reinits" if root_lost else None)
         # a subject that leaves many visible points unclaimed while most of its markers are unlabeled
         # is stuck in a partial labeling no search gets out of: it boots again
         n_free = int(np.count_nonzero(~claimed))
@@ -746,12 +741,7 @@ class Labeler:
             else:
                 t.stuck_frames = 0
             if t.stuck_frames > cfg.stuck_reinit_s * cfg.rate_hz:
-                t.status = BOOTING
-                t.bad_frames = 0
-                t.root_lost_frames = 0
-                t.stuck_frames = 0
-                self.stats["reinits"] += 1
-                self.stats["stuck_reinits"] += 1
+                self._reinit(t, "stuck_reinits")
         # ---- boot / re-initialise the others from the free points
         for i, t in enumerate(self.tracks):
             if t.status == TRACKING:
@@ -1286,6 +1276,16 @@ class Labeler:
             return None, None
         self._start_tracking(t, lab, fit)
         return lab, fit
+
+    def _reinit(self, t: _Track, reason: str | None) -> None:
+        """Send a tracked subject back to booting (counted in ``reinits`` and in ``reason``)."""
+        t.status = BOOTING
+        t.bad_frames = 0
+        t.root_lost_frames = 0
+        t.stuck_frames = 0
+        self.stats["reinits"] += 1
+        if reason is not None:
+            self.stats[reason] += 1
 
     def _start_tracking(self, t: _Track, lab: IntArray, fit: Any) -> None:
         t.status = TRACKING

@@ -172,6 +172,34 @@ def test_search_segment_finds_turned_segment() -> None:
     assert found is None or 1 not in found.tolist()
 
 
+def test_search_segment_takes_a_swap_pairs_points_when_only_their_order_is_in_doubt() -> None:
+    """A forearm's wrist pair (RoboSM's LWRA, LWRB: symmetric about the forearm's axis) seen with
+    the forearm predicted turned a quarter round: both orders of the pair keep every distance and
+    the prediction does not tell them apart. Without the pair known as a swap pair the search is
+    ambiguous (None); with it the points are taken (the order is the fit's to decide: tie_at).
+    A third labeling as near (a ghost on the shell, at the pair's distance from one of them) keeps
+    it ambiguous."""
+    from vststream.geometry.rotations import helical_to_matrix
+    from vststream.labeling.reacquire import search_segment_ordered
+
+    rng = np.random.default_rng(3)
+    centre = np.array([-1500.0, -1500.0, 1050.0])
+    local = np.array([[37.4, 30.0, -264.3], [-37.4, 30.0, -264.3]])
+    pred = centre + local @ _rot_about(2, np.pi / 2).T  # turned a quarter round the forearm
+    pts = np.vstack([centre + local + rng.normal(0, 0.5, (2, 3)), rng.uniform(-3000, 3000, (5, 3))])
+    avail = np.ones(pts.shape[0], dtype=bool)
+    pair = np.array([1, 0])
+    assert search_segment(centre, pred, pts, avail, tol_mm=8.0) is None
+    for backend in ("numba", "numpy"):
+        found, tie = search_segment_ordered(centre, pred, pts, avail, tol_mm=8.0, partner=pair, backend=backend)
+        assert found is not None and sorted(found.tolist()) == [0, 1] and tie == 0
+        # a ghost where WRB would be with the forearm turned half a radian about the WRA direction
+        ghost = centre + helical_to_matrix(local[0] / np.linalg.norm(local[0]) * 0.5) @ local[1]
+        pts2 = np.vstack([pts, ghost])
+        assert search_segment_ordered(centre, pred, pts2, np.ones(pts2.shape[0], dtype=bool), tol_mm=8.0,
+                                      partner=pair, backend=backend) == (None, -1)
+
+
 # -- ids -------------------------------------------------------------------------------------
 
 

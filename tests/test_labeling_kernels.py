@@ -728,3 +728,44 @@ def test_lost_segment_search_kernel_equals_the_reference(preset_name: str, seed:
     assert fast.stats["audit_relabels"] >= 1
     if preset_name == "stress-two":
         assert fast.stats["lone_labels_taken"] >= 1
+
+
+def test_search_segment_ordered_numba_equals_numpy() -> None:
+    """``nb_search_segment_ordered`` returns the labels and tie of the numpy reference on random
+    segments with a swap pair (two markers a half turn about the joint centre exchanges, like a
+    wrist bar's ends), predictions often turned far off (where both orders of the pair tie),
+    ghosts on the shells and points unavailable."""
+    from vststream.geometry.rotations import helical_to_matrix
+    from vststream.labeling.reacquire import search_segment_ordered
+
+    rng = np.random.default_rng(12)
+    ties = answered = 0
+    for trial in range(500):
+        centre = rng.uniform(-500.0, 500.0, 3)
+        half = rng.normal(0.0, 40.0, 3)
+        axis = np.array([0.0, 0.0, -250.0]) + rng.normal(0.0, 20.0, 3)
+        half -= axis * (half @ axis) / (axis @ axis)  # the pair is symmetric about the axis
+        local = [axis + half, axis - half]
+        if trial % 2:
+            local.append(axis * rng.uniform(0.2, 0.6))  # a marker on the axis (three markers)
+        model_l = np.array(local)
+        k = model_l.shape[0]
+        partner = np.full(k, -1, dtype=np.int64)
+        partner[0], partner[1] = 1, 0
+        true = centre + model_l @ helical_to_matrix(rng.normal(0.0, 0.3, 3)).T + rng.normal(0.0, 1.0, (k, 3))
+        pred_turn = helical_to_matrix(rng.normal(0.0, 1.5 if trial % 3 else 0.2, 3))
+        model = centre + model_l @ pred_turn.T
+        r = np.linalg.norm(model_l, axis=1)
+        dirs = rng.normal(size=(int(rng.integers(0, 5)), 3))
+        dirs /= np.maximum(np.linalg.norm(dirs, axis=1, keepdims=True), 1e-9)
+        pts = np.vstack([true, centre + dirs * rng.choice(r, dirs.shape[0])[:, None]])
+        pts = pts[rng.permutation(pts.shape[0])]
+        avail = rng.uniform(size=pts.shape[0]) > 0.05
+        a, ta = search_segment_ordered(centre, model, pts, avail, tol_mm=12.0, partner=partner, backend="numba")
+        b, tb = search_segment_ordered(centre, model, pts, avail, tol_mm=12.0, partner=partner, backend="numpy")
+        assert (a is None) == (b is None) and ta == tb, trial
+        if a is not None and b is not None:
+            np.testing.assert_array_equal(a, b)
+            answered += 1
+            ties += ta >= 0
+    assert answered > 150 and ties > 10  # both kinds of answer were compared

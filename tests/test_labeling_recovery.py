@@ -154,3 +154,33 @@ def test_a_subject_stuck_in_a_partial_labeling_boots_again(real_robo: Skeleton) 
     assert proc.stats["stuck_reinits"] >= 1
     assert bad == {}, bad
     assert proc.stats["errors"] == 0
+
+
+def test_a_wrist_pair_found_in_doubt_of_its_order_is_labeled_right(real_robo: Skeleton) -> None:
+    """The same stream, seed 11. RoboSM's wrist pairs (WRA, WRB) are symmetric about the forearm:
+    a half turn of the forearm exchanges them. The stream's left wrist used to stay wrong for good
+    (LWRA on LWRB's point, LWRB unlabeled, LFIN unlabeled or on LWRA's point): the search for the
+    pair found both orders equally near its prediction and took neither. The points are right and
+    only their order is in doubt, so the search now takes them (``order_ties``) and the pair's swap
+    audit settles the order by fit."""
+    skel = real_robo
+    sim = Simulator([("RoboSM", skel)], SimConfig(scenario="walk", rate_hz=RATE_HZ, noise_mm=1.0, occlusion=0.0,
+                                                  ghosts=0, seed=11))
+    rng = np.random.default_rng(11)
+    proc = FrameProcessor([("RoboSM", skel)], rate_hz=RATE_HZ)
+    names = list(skel.marker_names)
+    bad: dict[str, int] = {}
+    i = 0
+    while i < 900:
+        if 60 < i < 600 and rng.random() < 0.04:
+            i += int(rng.integers(5, 60))  # a burst of dropped frames
+        f = sim.frame(i)
+        proc.process(f.to_marker_frame())
+        if i >= 700:
+            want = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)
+            for m in np.flatnonzero(proc.last_labels[0] != want):
+                bad[names[int(m)]] = bad.get(names[int(m)], 0) + 1
+        i += 1
+    assert proc.stats["order_ties"] >= 1 and proc.stats["swaps_fixed"] >= 1
+    assert bad == {}, bad
+    assert proc.stats["errors"] == 0

@@ -1090,13 +1090,53 @@ def nb_search_segment(
     first, ties in index order), a one-marker segment's single candidate within ``single_max_mm``,
     the bound on labelings, the enumeration (``nb_segment_combos``), and of the labelings with the
     most markers the one nearest the prediction unless the second is within ``distinct_ratio``."""
+    partner = np.full(model.shape[0], -1, dtype=np.int64)
+    out, _ = nb_search_segment_ordered(centre, model, points, available, tol_mm, cos_min, single_max_mm,
+                                       max_candidates, max_combinations, distinct_ratio, chiral_min, partner)
+    return out
+
+
+@njit
+def nb_exchanged(a: IntArray, b: IntArray, partner: IntArray) -> int:  # pragma: no cover - compiled
+    """Where labelings a and b (K,) differ only by exchanging the points of one swap pair (markers
+    x < y with partner[x] == y and partner[y] == x, both labeled): x; else −1."""
+    x = -1
+    y = -1
+    for j in range(a.shape[0]):
+        if a[j] != b[j]:
+            if x < 0:
+                x = j
+            elif y < 0:
+                y = j
+            else:
+                return -1
+    if y < 0 or partner[x] != y or partner[y] != x:
+        return -1
+    if a[x] >= 0 and a[y] >= 0 and a[x] == b[y] and a[y] == b[x]:
+        return x
+    return -1
+
+
+@njit
+def nb_search_segment_ordered(
+    centre: FloatArray, model: FloatArray, points: FloatArray, available: BoolArray, tol_mm: float, cos_min: float,
+    single_max_mm: float, max_candidates: int, max_combinations: int, distinct_ratio: float, chiral_min: float,
+    partner: IntArray,
+) -> tuple[IntArray, int]:  # pragma: no cover - compiled
+    """``nb_search_segment`` with the one tie it may break: (labels, tie_at). partner (K,): each
+    marker's swap partner in the segment (a pair a half turn exchanges, ``labeler._swap_pairs``),
+    −1 none. When the two nearest labelings with the most markers differ only by exchanging the
+    points of a swap pair (and no third comes as close), the points are right and only their order
+    is in doubt: the nearer order is returned with tie_at = the pair's first marker (its partner is
+    the other), for the pair's swap audit to decide by fit; else tie_at is −1. Any other tie is
+    ambiguous, as in ``nb_search_segment``."""
     k = model.shape[0]
     empty = np.empty(0, dtype=np.int64)
     if k == 0:
-        return empty
+        return empty, -1
     idx, shell, any_shell = nb_shell(centre, model, points, available, tol_mm, cos_min)
     if not any_shell:
-        return empty
+        return empty, -1
     n = idx.shape[0]
     pts = np.empty((n, 3))
     rel_p = np.empty((n, 3))
@@ -1125,21 +1165,21 @@ def nb_search_segment(
         n_cands[j] = cj.shape[0] + 1  # and "none"
     if k == 1:
         if n_cands[0] != 2:
-            return empty
+            return empty, -1
         p = table[0, 0]
         dx = pts[p, 0] - model[0, 0]
         dy = pts[p, 1] - model[0, 1]
         dz = pts[p, 2] - model[0, 2]
         if np.sqrt(dx * dx + dy * dy + dz * dz) > single_max_mm:
-            return empty
+            return empty, -1
         out1 = np.empty(1, dtype=np.int64)
         out1[0] = idx[p]
-        return out1
+        return out1, -1
     total = 1
     for j in range(k):
         total *= n_cands[j]
         if total > max_combinations:
-            return empty
+            return empty, -1
     dm = np.empty((k, k))
     for a in range(k):
         for b in range(k):
@@ -1149,25 +1189,35 @@ def nb_search_segment(
             dm[a, b] = np.sqrt(dx * dx + dy * dy + dz * dz)
     n_sel, costs, combos = nb_segment_combos(table, n_cands, pts, model, rel_m, rel_p, dm, tol_mm, chiral_min)
     if n_sel.shape[0] == 0:
-        return empty
+        return empty, -1
     top = n_sel.max()
     b1 = -1
     b2 = -1
-    for f in range(n_sel.shape[0]):  # the two nearest with the most markers, ties in order (a stable sort)
+    b3 = -1
+    for f in range(n_sel.shape[0]):  # the three nearest with the most markers, ties in order (a stable sort)
         if n_sel[f] != top:
             continue
         if b1 < 0 or costs[f] < costs[b1]:
+            b3 = b2
             b2 = b1
             b1 = f
         elif b2 < 0 or costs[f] < costs[b2]:
+            b3 = b2
             b2 = f
+        elif b3 < 0 or costs[f] < costs[b3]:
+            b3 = f
+    tie = -1
     if b2 >= 0 and costs[b1] > distinct_ratio * costs[b2]:
-        return empty  # two labelings fit the segment's shape equally well: ambiguous
+        # two labelings fit the segment's shape equally well: ambiguous, unless they differ only
+        # in the order of a swap pair's two points and no third comes as close
+        tie = nb_exchanged(combos[b1], combos[b2], partner)
+        if tie < 0 or (b3 >= 0 and costs[b1] > distinct_ratio * costs[b3]):
+            return empty, -1
     out = np.empty(k, dtype=np.int64)
     for j in range(k):
         c = combos[b1, j]
         out[j] = idx[c] if c >= 0 else -1
-    return out
+    return out, tie
 
 
 @njit
@@ -1190,15 +1240,17 @@ def nb_search_lost_segments(
     lab: IntArray, taken: BoolArray, miss: IntArray, pose_doubt: BoolArray,
     frame_index: int, reacq_after_frames: int, long_lost_frames: int, long_lost_every: int, audit_frames: int,
     eager: bool, tol_mm: float, cos_min: float, single_max_mm: float, max_candidates: int, max_combinations: int,
-    distinct_ratio: float, chiral_min: float,
+    distinct_ratio: float, chiral_min: float, swap_partner: IntArray, order_tie: BoolArray,
 ) -> IntArray:  # pragma: no cover - compiled
     """``Labeler._search_lost_segments`` in one compiled call (``_search_lost_segments_numpy`` is the
     reference): the groups of ``nb_group_selection``, the mirror test of the checked ones, then
     for every lost, audited or mirrored group in order a ``nb_search_segment`` about its joint
     centre among the points not taken (its own and other groups' lone labels competing), its
     labels replaced when the search explains more. lab, taken, miss and pose_doubt are updated
-    in place. Returns the counts (audit relabels, lone labels taken, groups found)."""
-    counts = np.zeros(3, dtype=np.int64)
+    in place. swap_partner (M,): each marker's swap partner (−1 none); a group found with a swap
+    pair's order in doubt (``nb_search_segment_ordered``) has both markers set in order_tie (M,).
+    Returns the counts (audit relabels, lone labels taken, groups found, orders in doubt)."""
+    counts = np.zeros(4, dtype=np.int64)
     lost, audit, mirror, n_lab = nb_group_selection(group_start, group_members, miss, lab, frame_index,
                                                     reacq_after_frames, long_lost_frames, long_lost_every,
                                                     audit_frames, eager)
@@ -1241,11 +1293,15 @@ def nb_search_lost_segments(
         size = b - a
         had = np.empty(size, dtype=np.int64)
         gm = np.empty((size, 3))
+        partner = np.full(size, -1, dtype=np.int64)  # swap partners, as positions in the group
         for j in range(size):
             m = group_members[a + j]
             had[j] = lab[m]
             for c in range(3):
                 gm[j, c] = model[m, c]
+            for j2 in range(size):
+                if group_members[a + j2] == swap_partner[m]:
+                    partner[j] = j2
         for i in range(n_pts):
             avail[i] = not taken[i]
         for j in range(size):
@@ -1256,8 +1312,8 @@ def nb_search_lost_segments(
         for i in range(lone.shape[0]):
             avail[lab[lone[i]]] = True
         _joint_centre(group_seg[g], parent, pre_t, seg_R, seg_t, centre)
-        found = nb_search_segment(centre, gm, points, avail, tol_mm, cos_min, single_max_mm, max_candidates,
-                                  max_combinations, distinct_ratio, chiral_min)
+        found, tie = nb_search_segment_ordered(centre, gm, points, avail, tol_mm, cos_min, single_max_mm,
+                                               max_candidates, max_combinations, distinct_ratio, chiral_min, partner)
         if found.shape[0] == 0:
             continue
         n_found = 0
@@ -1302,4 +1358,8 @@ def nb_search_lost_segments(
             if found[j] >= 0:
                 taken[found[j]] = True
         counts[2] += 1
+        if tie >= 0:
+            counts[3] += 1
+            order_tie[group_members[a + tie]] = True
+            order_tie[group_members[a + partner[tie]]] = True
     return counts

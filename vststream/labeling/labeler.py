@@ -95,7 +95,7 @@ from vststream.labeling.reacquire import (
     SEARCH_MAX_ANGLE_RAD,
     cluster_match,
     rigid_groups,
-    search_segment,
+    search_segment_ordered,
 )
 
 FloatArray = npt.NDArray[np.float64]
@@ -288,6 +288,10 @@ class _Track:
     swap_b: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     swap_period: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (P,) frames, 0: the base
     swap_next: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (P,) no periodic audit before
+    #: (M,) each marker's swap partner (−1 none; a marker of two pairs has none), and (M,) the
+    #: markers a segment search placed with their pair's order in doubt (cleared once flagged due)
+    swap_partner: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    order_tie: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     subtree_dofs: list[IntArray] = field(default_factory=list)  # (S,) DOFs of each segment and its descendants
     seen_frames: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (M,) frames labeled since the boot
     vouched: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (M,) placed by a chain search
@@ -369,6 +373,19 @@ def _swap_pairs(skel: Skeleton, groups: list[tuple[int, IntArray]], ref: FloatAr
     return out
 
 
+def _swap_partners(n_markers: int, pairs: list[tuple[int, int, IntArray]]) -> IntArray:
+    """(M,) each marker's swap partner, −1 for none and for a marker in more than one pair (its
+    order with either is not a single exchange)."""
+    out = np.full(n_markers, -1, dtype=np.int64)
+    count = np.zeros(n_markers, dtype=np.int64)
+    for a, b, _ in pairs:
+        out[a], out[b] = b, a
+        count[a] += 1
+        count[b] += 1
+    out[count > 1] = -1
+    return out
+
+
 class Labeler:
     """Labels and fits one or more subjects per frame (see the module docstring)."""
 
@@ -402,6 +419,7 @@ class Labeler:
             "chain_searches_found": 0,
             "swaps_fixed": 0,
             "swap_audits": 0,
+            "order_ties": 0,
         }
         self._frame_index = 0
         self._chain_ns = 0  # fit time inside this frame's chain searches (counted as solve time)
@@ -471,6 +489,8 @@ class Labeler:
             swap_b=np.array([b for _, b, _ in pairs], dtype=np.int64),
             swap_period=np.zeros(len(pairs), dtype=np.int64),
             swap_next=np.zeros(len(pairs), dtype=np.int64),
+            swap_partner=_swap_partners(m, pairs),
+            order_tie=np.zeros(m, dtype=bool),
             group_start=np.cumsum([0] + [gm.size for _, gm in groups]).astype(np.int64),
             group_members=np.concatenate([gm for _, gm in groups] + [np.zeros(0, dtype=np.int64)]).astype(np.int64),
             group_seg=np.array([sg for sg, _ in groups], dtype=np.int64),
@@ -879,13 +899,22 @@ class Labeler:
             np.ascontiguousarray(fit.model_markers, dtype=np.float64), points, lab, taken, t.miss, t.pose_doubt,
             self._frame_index, cfg.reacq_after_frames, cfg.long_lost_frames, cfg.long_lost_every, cfg.audit_frames,
             self._frame_index < t.eager_until, cfg.rigid_tol_mm, _SEARCH_COS_MIN, cfg.single_search_mm,
-            MAX_CANDIDATES, MAX_COMBINATIONS, DISTINCT_RATIO, CHIRAL_MIN)
+            MAX_CANDIDATES, MAX_COMBINATIONS, DISTINCT_RATIO, CHIRAL_MIN, t.swap_partner, t.order_tie)
         if counts[0]:
             self.stats["audit_relabels"] += int(counts[0])
         if counts[1]:
             self.stats["lone_labels_taken"] += int(counts[1])
         if counts[2]:
             self.stats["segment_searches_found"] += int(counts[2])
+        if counts[3]:
+            self._order_ties_due(t, int(counts[3]))
+
+    def _order_ties_due(self, t: _Track, n: int) -> None:
+        """A segment search placed n swap pairs' points with their order in doubt (``t.order_tie``):
+        the fit decides it, in the pairs' swap audits of the next frames."""
+        self.stats["order_ties"] += n
+        t.swap_due |= t.order_tie[t.swap_a] & t.order_tie[t.swap_b]
+        t.order_tie[:] = False
 
     def _search_lost_segments_numpy(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray,
                                     taken: BoolArray) -> None:
@@ -932,8 +961,10 @@ class Labeler:
             lone = self._lone_labels(t, lab, exclude=int(g))
             avail[lab[lone]] = True
             centre = centre_of(s)
-            found = search_segment(centre, model[sm], points, avail, tol_mm=cfg.rigid_tol_mm,
-                                   single_max_mm=cfg.single_search_mm)
+            part = np.array([int(np.flatnonzero(sm == t.swap_partner[m])[0]) if t.swap_partner[m] in sm else -1
+                             for m in sm], dtype=np.int64)
+            found, tie = search_segment_ordered(centre, model[sm], points, avail, tol_mm=cfg.rigid_tol_mm,
+                                                single_max_mm=cfg.single_search_mm, partner=part, backend="numpy")
             if found is None:
                 continue
             n_found = int((found >= 0).sum())
@@ -960,6 +991,9 @@ class Labeler:
             lab[sm] = found
             taken[found[found >= 0]] = True
             self.stats["segment_searches_found"] += 1
+            if tie >= 0:
+                t.order_tie[sm[[tie, int(part[tie])]]] = True
+                self._order_ties_due(t, 1)
 
     def _search_lost_chains(
         self, t: _Track, lab: IntArray, fit: Any, points: FloatArray, taken: BoolArray

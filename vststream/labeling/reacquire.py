@@ -22,7 +22,7 @@ import numpy as np
 import numpy.typing as npt
 
 from vststream.kinematics.tree import JointType, Skeleton
-from vststream.labeling.kernels import nb_search_segment
+from vststream.labeling.kernels import nb_search_segment, nb_search_segment_ordered
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -59,19 +59,55 @@ def search_segment(
     (``kernels.nb_search_segment``: the same steps, order and tests), "numpy" in Python (the
     reference).
     """
-    k = model.shape[0]
-    if k == 0:
-        return None
     if backend == "numba":
+        if model.shape[0] == 0:
+            return None
         out = nb_search_segment(
             np.ascontiguousarray(centre, dtype=np.float64), np.ascontiguousarray(model, dtype=np.float64),
             np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(available, dtype=np.bool_),
             float(tol_mm), float(np.cos(max_angle_rad)), float(single_max_mm), MAX_CANDIDATES, MAX_COMBINATIONS,
             DISTINCT_RATIO, CHIRAL_MIN)
         return out if out.shape[0] else None
+    return search_segment_ordered(centre, model, points, available, tol_mm=tol_mm, max_angle_rad=max_angle_rad,
+                                  single_max_mm=single_max_mm, backend=backend)[0]
+
+
+def search_segment_ordered(
+    centre: FloatArray,
+    model: FloatArray,
+    points: FloatArray,
+    available: BoolArray,
+    *,
+    tol_mm: float,
+    max_angle_rad: float = SEARCH_MAX_ANGLE_RAD,
+    single_max_mm: float = float("inf"),
+    partner: IntArray | None = None,
+    backend: str = "numba",
+) -> tuple[IntArray | None, int]:
+    """``search_segment`` that may break one tie: (labels or None, tie_at).
+
+    partner (K,): each marker's swap partner in the segment (two markers a half turn about the
+    joint centre exchanges, such as a wrist bar's two ends), −1 none. Such a pair's two orders
+    keep every distance, so the search cannot tell them apart; but when the two nearest labelings
+    with the most markers differ only in that order (and no third comes as close), their points are
+    right. The nearer order is returned with tie_at = the pair's first marker (the caller has the
+    fit decide the order, ``Labeler._audit_swaps``); otherwise tie_at is −1 and a tie is ambiguous
+    (None), as in ``search_segment``.
+    """
+    k = model.shape[0]
+    part = np.full(k, -1, dtype=np.int64) if partner is None else np.ascontiguousarray(partner, dtype=np.int64)
+    if k == 0:
+        return None, -1
+    if backend == "numba":
+        out, tie = nb_search_segment_ordered(
+            np.ascontiguousarray(centre, dtype=np.float64), np.ascontiguousarray(model, dtype=np.float64),
+            np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(available, dtype=np.bool_),
+            float(tol_mm), float(np.cos(max_angle_rad)), float(single_max_mm), MAX_CANDIDATES, MAX_COMBINATIONS,
+            DISTINCT_RATIO, CHIRAL_MIN, part)
+        return (out if out.shape[0] else None), int(tie)
     idx = np.flatnonzero(available)
     if idx.size == 0:
-        return None
+        return None, -1
     pts = points[idx]
     rel_m = model - centre
     r_m = np.linalg.norm(rel_m, axis=1)
@@ -81,7 +117,7 @@ def search_segment(
     cosang = (rel_m @ rel_p.T) / np.maximum(r_m[:, None] * r_p[None, :], 1e-9)
     shell &= (cosang > np.cos(max_angle_rad)) | (r_m[:, None] <= 1e-6)
     if not shell.any():
-        return None
+        return None, -1
     cands: list[list[int]] = []
     for j in range(k):
         c = np.flatnonzero(shell[j])
@@ -92,13 +128,13 @@ def search_segment(
     if k == 1:
         real = cands[0][:-1]
         if len(real) != 1 or float(np.linalg.norm(pts[real[0]] - model[0])) > single_max_mm:
-            return None
-        return np.array([idx[real[0]]], dtype=np.int64)
+            return None, -1
+        return np.array([idx[real[0]]], dtype=np.int64), -1
     total = 1
     for cl in cands:
         total *= len(cl)
     if total > MAX_COMBINATIONS:
-        return None
+        return None, -1
     dm = np.linalg.norm(model[:, None, :] - model[None, :, :], axis=2)
     found: list[tuple[int, float, tuple[int, ...]]] = []
     for combo in itertools.product(*cands):
@@ -114,15 +150,31 @@ def search_segment(
             continue  # the right distances but a mirror image (two wrist markers swapped)
         found.append((len(sel), float(np.sum(np.linalg.norm(p - model[sel], axis=1))), combo))
     if not found:
-        return None
+        return None, -1
     top = max(f[0] for f in found)
     best_set = sorted((f for f in found if f[0] == top), key=lambda f: f[1])
+    tie = -1
     if len(best_set) > 1 and best_set[0][1] > DISTINCT_RATIO * best_set[1][1]:
         # two labelings (a symmetric head turned round, two wrist markers swapped) fit the
-        # segment's shape equally well and the prediction does not tell them apart: ambiguous
-        return None
+        # segment's shape equally well and the prediction does not tell them apart: ambiguous,
+        # unless they differ only in the order of a swap pair's points and no third is as near
+        tie = _exchanged(best_set[0][2], best_set[1][2], part)
+        if tie < 0 or (len(best_set) > 2 and best_set[0][1] > DISTINCT_RATIO * best_set[2][1]):
+            return None, -1
     best_lab = best_set[0][2]
-    return np.array([idx[c] if c >= 0 else -1 for c in best_lab], dtype=np.int64)
+    return np.array([idx[c] if c >= 0 else -1 for c in best_lab], dtype=np.int64), tie
+
+
+def _exchanged(a: tuple[int, ...], b: tuple[int, ...], partner: IntArray) -> int:
+    """``kernels.nb_exchanged``: x where labelings a and b differ only by exchanging the points of
+    the swap pair (x, partner[x]), both labeled; else −1."""
+    diff = [j for j in range(len(a)) if a[j] != b[j]]
+    if len(diff) != 2:
+        return -1
+    x, y = diff
+    if int(partner[x]) != y or int(partner[y]) != x or a[x] < 0 or a[y] < 0 or a[x] != b[y] or a[y] != b[x]:
+        return -1
+    return x
 
 
 #: A marker triple spans a volume (about the joint centre) when its determinant exceeds this

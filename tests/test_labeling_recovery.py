@@ -130,13 +130,17 @@ def real_robo() -> Skeleton:
 
 def test_a_subject_stuck_in_a_partial_labeling_boots_again(real_robo: Skeleton) -> None:
     """RoboSM walking, with bursts of 5-60 frames dropped in its first 2.5 s (a daemon that fell
-    behind on a slow machine). Seed 9 of that stream left the subject with 18 of its 35 markers
-    labeled (thorax and arms) to the end, the other 17 in view and claimed by nobody, its pelvis
-    placed by two markers. It now boots again (``stuck_reinits``) and every marker is right."""
+    behind on a slow machine). Seed 9 of that stream used to leave the subject with 18 of its 35
+    markers labeled (thorax and arms) to the end, the other 17 in view and claimed by nobody, its
+    pelvis placed by two markers; ``stuck_reinits`` was made for it. Since the wrist and foot audits
+    (``order_ties``, ``_turn_pairs``) that stream no longer gets there. Seed 38 reaches the stuck
+    state with its pelvis unlabeled too: the stuck rule boots it again (frame 759), 5 frames before
+    the root rule would have (``root_reinits``, frame 764 with the stuck rule off), and every marker
+    is right from then on. So the labels here do not depend on the stuck rule; its firing does."""
     skel = real_robo
     sim = Simulator([("RoboSM", skel)], SimConfig(scenario="walk", rate_hz=RATE_HZ, noise_mm=1.0, occlusion=0.0,
-                                                  ghosts=0, seed=9))
-    rng = np.random.default_rng(9)
+                                                  ghosts=0, seed=38))
+    rng = np.random.default_rng(38)
     proc = FrameProcessor([("RoboSM", skel)], rate_hz=RATE_HZ)
     names = list(skel.marker_names)
     bad: dict[str, int] = {}
@@ -151,7 +155,7 @@ def test_a_subject_stuck_in_a_partial_labeling_boots_again(real_robo: Skeleton) 
             for m in np.flatnonzero(proc.last_labels[0] != want):
                 bad[names[int(m)]] = bad.get(names[int(m)], 0) + 1
         i += 1
-    assert proc.stats["stuck_reinits"] >= 1
+    assert proc.stats["stuck_reinits"] >= 1 and proc.stats["root_reinits"] == 0
     assert bad == {}, bad
     assert proc.stats["errors"] == 0
 
@@ -182,5 +186,34 @@ def test_a_wrist_pair_found_in_doubt_of_its_order_is_labeled_right(real_robo: Sk
                 bad[names[int(m)]] = bad.get(names[int(m)], 0) + 1
         i += 1
     assert proc.stats["order_ties"] >= 1 and proc.stats["swaps_fixed"] >= 1
+    assert bad == {}, bad
+    assert proc.stats["errors"] == 0
+
+
+def test_a_foot_turned_round_on_its_shank_is_labeled_right_again(real_robo: Skeleton) -> None:
+    """The same stream, seed 6. A boot took the left foot heel on toe and toe on heel. No distance
+    tells (the pair keeps its own), and the leg, fitted loosely around the foot turned 143° on its
+    shank, held every residual under the rejection limits (8-19 mm) to the end of the take. A
+    two-marker group's pair is now audited like a swap pair when its joints sit that far from their
+    mean (``turn_doubt_sd2``): both labelings are fitted and the exchange wins."""
+    skel = real_robo
+    sim = Simulator([("RoboSM", skel)], SimConfig(scenario="walk", rate_hz=RATE_HZ, noise_mm=1.0, occlusion=0.0,
+                                                  ghosts=0, seed=6))
+    rng = np.random.default_rng(6)
+    proc = FrameProcessor([("RoboSM", skel)], rate_hz=RATE_HZ)
+    names = list(skel.marker_names)
+    bad: dict[str, int] = {}
+    i = 0
+    while i < 900:
+        if 60 < i < 600 and rng.random() < 0.04:
+            i += int(rng.integers(5, 60))  # a burst of dropped frames
+        f = sim.frame(i)
+        proc.process(f.to_marker_frame())
+        if i >= 700:
+            want = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)
+            for m in np.flatnonzero(proc.last_labels[0] != want):
+                bad[names[int(m)]] = bad.get(names[int(m)], 0) + 1
+        i += 1
+    assert proc.stats["swaps_fixed"] >= 1
     assert bad == {}, bad
     assert proc.stats["errors"] == 0

@@ -215,6 +215,9 @@ class LabelerConfig:
     #: a periodic audit fits the exchange only when the pair's joints (the current fit) are this many
     #: squared standard deviations from their mean (a forearm turned half round: about 6.5).
     swap_doubt_sd2: float = 2.0
+    #: the same for a two-marker group's pair (``_turn_pairs``: a foot's heel and toe), whose
+    #: exchange no distance keeps: a walking knee or ankle reaches 2.7, a foot turned round 8.7.
+    turn_doubt_sd2: float = 5.0
     #: a chain below a group tracked before is searched only once the group has been lost this long (s).
     chain_lost_s: float = 0.25
     chain: ChainConfig = field(default_factory=ChainConfig)
@@ -291,6 +294,7 @@ class _Track:
     #: (M,) each marker's swap partner (−1 none; a marker of two pairs has none), and (M,) the
     #: markers a segment search placed with their pair's order in doubt (cleared once flagged due)
     swap_partner: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    swap_turn: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (P,) a _turn_pairs pair
     order_tie: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     subtree_dofs: list[IntArray] = field(default_factory=list)  # (S,) DOFs of each segment and its descendants
     seen_frames: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (M,) frames labeled since the boot
@@ -370,6 +374,23 @@ def _swap_pairs(skel: Skeleton, groups: list[tuple[int, IntArray]], ref: FloatAr
                 p = int(skel.parent[s])
                 segs = np.array([s] + ([p] if p >= 0 else []), dtype=np.int64)
                 out.append((a, b, segs))
+    return out
+
+
+def _turn_pairs(skel: Skeleton, groups: list[tuple[int, IntArray]],
+                have: list[tuple[int, int, IntArray]]) -> list[tuple[int, int, IntArray]]:
+    """The marker pair of every two-marker rigid group that is not a swap pair (a foot's heel and
+    toe, a thigh's THI and KNE). No distance keeps their exchange, but a segment turned round with
+    its leg fitted loosely around it can hold it at residuals under the rejection limits (RoboSM's
+    foot booted heel on toe: 8-19 mm down the leg, the foot turned 143° on its shank). Audited
+    like the swap pairs (``_audit_swaps``), when the fit turns their joints ``turn_doubt_sd2``."""
+    seen = {(a, b) for a, b, _ in have}
+    out: list[tuple[int, int, IntArray]] = []
+    for s, gm in groups:
+        if gm.size != 2 or (int(gm[0]), int(gm[1])) in seen:
+            continue
+        p = int(skel.parent[s])
+        out.append((int(gm[0]), int(gm[1]), np.array([s] + ([p] if p >= 0 else []), dtype=np.int64)))
     return out
 
 
@@ -453,7 +474,9 @@ class Labeler:
         pair_a = np.asarray(pa, dtype=np.int64)
         pair_b = np.asarray(pb, dtype=np.int64)
         pair_d = np.linalg.norm(ref[pair_a] - ref[pair_b], axis=1) if pa else np.zeros(0)
-        pairs = _swap_pairs(skel, groups, ref, self.config.rigid_tol_mm)
+        sym = _swap_pairs(skel, groups, ref, self.config.rigid_tol_mm)
+        turn = _turn_pairs(skel, groups, sym)
+        pairs = sym + turn
         return _Track(
             name=name,
             free_children=free_children,
@@ -489,7 +512,8 @@ class Labeler:
             swap_b=np.array([b for _, b, _ in pairs], dtype=np.int64),
             swap_period=np.zeros(len(pairs), dtype=np.int64),
             swap_next=np.zeros(len(pairs), dtype=np.int64),
-            swap_partner=_swap_partners(m, pairs),
+            swap_partner=_swap_partners(m, sym),
+            swap_turn=np.array([False] * len(sym) + [True] * len(turn), dtype=bool),
             order_tie=np.zeros(m, dtype=bool),
             group_start=np.cumsum([0] + [gm.size for _, gm in groups]).astype(np.int64),
             group_members=np.concatenate([gm for _, gm in groups] + [np.zeros(0, dtype=np.int64)]).astype(np.int64),
@@ -1136,7 +1160,8 @@ class Labeler:
         chain hypotheses (``chains.score_labels``: residuals plus the joint prior); the exchange
         replaces the current one when it scores better by ``chain_margin_mm2``. One pair per frame.
         A periodic audit that keeps the labels doubles the pair's period (to
-        ``swap_audit_max_every``) until a marker of the pair is unlabeled or the pair exchanged."""
+        ``swap_audit_max_every``) until a marker of the pair is unlabeled or the pair exchanged.
+        A two-marker group's pair (``_turn_pairs``) is audited the same way, at ``turn_doubt_sd2``."""
         cfg = self.config
         if not t.swap_pairs or cfg.swap_audit_every <= 0:
             return None
@@ -1150,7 +1175,8 @@ class Labeler:
             placed = bool(t.swap_due[k])
             t.swap_due[k] = False
             prior = t.swap_priors[k]
-            if not placed and prior_cost(fit, prior, cfg.chain) < cfg.swap_doubt_sd2 * cfg.chain.prior_mm2:
+            doubt = cfg.turn_doubt_sd2 if t.swap_turn[k] else cfg.swap_doubt_sd2
+            if not placed and prior_cost(fit, prior, cfg.chain) < doubt * cfg.chain.prior_mm2:
                 return None  # the pair's joints sit near their mean: nothing to doubt, no fit spent
             ts = time.perf_counter_ns()
             self.stats["swap_audits"] += 1

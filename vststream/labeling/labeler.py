@@ -30,7 +30,10 @@ by at most one subject):
    the boot, or unseen for 0.25 s) is searched as a chain, proximal first, scored by the fit
    (``chains.py``, ``_search_lost_chains``): a real subject file 20–40 mm off its body, a static pose
    far from neutral. Two markers a half turn exchanges (a wrist pair) are decided by the joint
-   prior (``_audit_swaps``). When round 2 changes nothing, the first fit stands.
+   prior (``_audit_swaps``): a search that finds their two points and cannot tell their order takes
+   them and leaves the order to that audit (``order_ties``); a two-marker group's pair (a foot's heel
+   and toe) is audited the same way when its joints sit far from their mean (``_turn_pairs``).
+   When round 2 changes nothing, the first fit stands.
 6. **Re-initialisation**: a subject with too few labeled markers for ``reinit_after_s`` goes
    back to booting (``boot.py``) from the free points, with its last pose as an extra hypothesis.
 

@@ -117,7 +117,9 @@ class FrameProcessor:
         ``segment_searches_found`` (lost groups found by the joint-centre search); ``audit_relabels``;
         ``lone_labels_taken`` (a group's only label, which nothing rigid confirmed, taken back by a
         rigid labeling of another group: a heel booted on the ankle's point);
-        ``rigid_drops`` (labels breaking their rigid body's distances); ``rejected`` (labels dropped on
+        ``rigid_drops`` (labels breaking their rigid body's distances); ``swap_audits`` /
+        ``swaps_fixed`` (a marker pair's exchange fitted / taken); ``order_ties`` (a swap pair's points
+        found with only their order in doubt, left to its audit); ``rejected`` (labels dropped on
         residual); ``wrong_ids`` / ``wrong_ids_caught`` (ids that failed the gate and were relabeled);
         ``absurd_points``; ``errors`` (frames whose labeling failed internally, published at quality 0);
         ``subjects_tracking`` (now)."""

@@ -769,3 +769,24 @@ def test_search_segment_ordered_numba_equals_numpy() -> None:
             answered += 1
             ties += ta >= 0
     assert answered > 150 and ties > 10  # both kinds of answer were compared
+
+
+def test_min_joint_cos_matches_the_rotation_angles() -> None:
+    """``nb_min_joint_cos`` gives the cosine of the largest angle by which any joint is turned from
+    its reference orientation relative to its parent, as numpy computes it from the matrices."""
+    from vststream.geometry.rotations import helical_to_matrix
+    from vststream.labeling.kernels import nb_min_joint_cos
+
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        n = 6
+        seg_r = np.array([helical_to_matrix(rng.normal(0.0, 1.5, 3)) for _ in range(n)])
+        joint_seg = np.array([1, 2, 3, 4, 5], dtype=np.int64)
+        joint_parent = np.array([0, 1, 1, 0, 4], dtype=np.int64)
+        rel0 = np.array([helical_to_matrix(rng.normal(0.0, 0.5, 3)) for _ in range(5)])
+        want = min((np.trace(rel0[j].T @ seg_r[p].T @ seg_r[s]) - 1.0) / 2.0
+                   for j, (s, p) in enumerate(zip(joint_seg, joint_parent, strict=True)))
+        assert nb_min_joint_cos(seg_r, joint_seg, joint_parent, rel0) == pytest.approx(want, abs=1e-12)
+    # the reference pose itself turns nothing
+    assert nb_min_joint_cos(seg_r, joint_seg, joint_parent,
+                            np.einsum("jki,jkl->jil", seg_r[joint_parent], seg_r[joint_seg])) == pytest.approx(1.0)

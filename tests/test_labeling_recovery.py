@@ -217,3 +217,33 @@ def test_a_foot_turned_round_on_its_shank_is_labeled_right_again(real_robo: Skel
     assert proc.stats["swaps_fixed"] >= 1
     assert bad == {}, bad
     assert proc.stats["errors"] == 0
+
+
+def test_a_subject_fitted_turned_round_on_its_legs_boots_again(real_robo: Skeleton) -> None:
+    """The same stream, seed 0. A boot in the middle of the walk took the pelvis with RASI on RPSI's
+    point (LPSI and RPSI unlabeled); the thorax was then labeled turned round onto it, and the arms
+    left for right. About two thirds of the markers stayed labeled, every residual under its limit,
+    and it held to the end of the take. No body turns a joint that far: a fit that turns one more
+    than ``pose_reinit_deg`` (160°) for ``pose_reinit_s`` now boots the subject again (frame 690),
+    and 0.5 s later every marker is right."""
+    skel = real_robo
+    sim = Simulator([("RoboSM", skel)], SimConfig(scenario="walk", rate_hz=RATE_HZ, noise_mm=1.0, occlusion=0.0,
+                                                  ghosts=0, seed=0))
+    rng = np.random.default_rng(0)
+    proc = FrameProcessor([("RoboSM", skel)], rate_hz=RATE_HZ)
+    names = list(skel.marker_names)
+    bad: dict[str, int] = {}
+    i = 0
+    while i < 1000:
+        if 60 < i < 600 and rng.random() < 0.04:
+            i += int(rng.integers(5, 60))  # a burst of dropped frames
+        f = sim.frame(i)
+        proc.process(f.to_marker_frame())
+        if i >= 820:
+            want = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)
+            for m in np.flatnonzero(proc.last_labels[0] != want):
+                bad[names[int(m)]] = bad.get(names[int(m)], 0) + 1
+        i += 1
+    assert bad == {}, bad
+    assert proc.stats["pose_reinits"] >= 1
+    assert proc.stats["errors"] == 0

@@ -954,6 +954,30 @@ def nb_chain_groups(
 
 
 @njit
+def nb_min_joint_cos(seg_R: FloatArray, joint_seg: IntArray, joint_parent: IntArray,
+                     rel0: FloatArray) -> float:  # pragma: no cover - compiled
+    """``Labeler``'s pose test: the smallest cosine, over the joints j, of the angle by which the
+    fit (seg_R (S, 3, 3), segment to world) turns segment joint_seg[j] relative to its parent
+    joint_parent[j] away from its reference orientation rel0[j] (parent to segment, (J, 3, 3)):
+    (trace(rel0ᵀ · R_parentᵀ · R_segment) − 1) / 2."""
+    best = 1.0
+    for j in range(joint_seg.shape[0]):
+        s = joint_seg[j]
+        p = joint_parent[j]
+        tr = 0.0
+        for a in range(3):
+            for b in range(3):
+                rel = 0.0
+                for k in range(3):
+                    rel += seg_R[p, k, a] * seg_R[s, k, b]
+                tr += rel0[j, a, b] * rel
+        c = (tr - 1.0) / 2.0
+        if c < best:
+            best = c
+    return best
+
+
+@njit
 def nb_swap_due(
     lab: IntArray, miss: IntArray, pair_a: IntArray, pair_b: IntArray, due: BoolArray, period: IntArray,
     next_frame: IntArray, frame_index: int, every: int,

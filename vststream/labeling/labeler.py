@@ -72,6 +72,7 @@ from vststream.labeling.kernels import (
     nb_chain_groups,
     nb_group_selection,
     nb_lone_labels,
+    nb_min_joint_cos,
     nb_mirrored,
     nb_observed,
     nb_reacquired,
@@ -184,6 +185,11 @@ class LabelerConfig:
     stuck_free_min: int = 8
     stuck_free_ratio: float = 0.75
     stuck_reinit_s: float = 1.0
+    #: ... and one whose fit turns any joint (not Free, not Dummy) more than pose_reinit_deg from
+    #: its reference orientation for pose_reinit_s: no body does that (walking turns a knee 65°,
+    #: fast kicks 87°), a labeling with the pelvis and thorax turned round on the legs does.
+    pose_reinit_deg: float = 160.0
+    pose_reinit_s: float = 0.5
     #: retry interval of a failed boot (s), doubling with every failed attempt up to boot_retry_max_s.
     boot_retry_s: float = 0.02
     boot_retry_max_s: float = 0.25
@@ -266,6 +272,12 @@ class _Track:
     root_markers: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     root_lost_frames: int = 0  # frames in a row with none of them labeled
     stuck_frames: int = 0  # frames in a row stuck in a partial labeling (``LabelerConfig.stuck_fraction``)
+    pose_frames: int = 0  # frames in a row with a joint turned past ``LabelerConfig.pose_reinit_deg``
+    #: (J,) the segments with a Hinge, HardySpicer or Ball joint, (J,) their parents, and (J, 3, 3)
+    #: each one's orientation relative to its parent in the reference pose (``_turned_joints``)
+    joint_seg: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    joint_parent: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    joint_rel0: FloatArray = field(default_factory=lambda: np.zeros((0, 3, 3)))
     next_boot_frame: int = -(10**9)
     booted_once: bool = False
     seg_mask: BoolArray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))  # (S, M)
@@ -431,6 +443,7 @@ class Labeler:
             "reinits": 0,
             "root_reinits": 0,
             "stuck_reinits": 0,
+            "pose_reinits": 0,
             "wrong_ids": 0,
             "rejected": 0,
             "absurd_points": 0,
@@ -446,6 +459,7 @@ class Labeler:
             "order_ties": 0,
         }
         self._frame_index = 0
+        self._pose_cos = float(np.cos(np.radians(self.config.pose_reinit_deg)))
         self._chain_ns = 0  # fit time inside this frame's chain searches (counted as solve time)
         self._last_frame: int | None = None
 
@@ -478,6 +492,10 @@ class Labeler:
         pair_b = np.asarray(pb, dtype=np.int64)
         pair_d = np.linalg.norm(ref[pair_a] - ref[pair_b], axis=1) if pa else np.zeros(0)
         sym = _swap_pairs(skel, groups, ref, self.config.rigid_tol_mm)
+        joint_seg = np.array([s for s in range(skel.n_segments) if int(skel.parent[s]) >= 0
+                              and int(skel.joint_type[s]) not in (JointType.DUMMY, JointType.FREE)], dtype=np.int64)
+        joint_parent = skel.parent[joint_seg].astype(np.int64)
+        joint_rel0 = np.ascontiguousarray(np.einsum("jki,jkl->jil", ref_R[joint_parent], ref_R[joint_seg]))
         turn = _turn_pairs(skel, groups, sym)
         pairs = sym + turn
         return _Track(
@@ -516,6 +534,9 @@ class Labeler:
             swap_period=np.zeros(len(pairs), dtype=np.int64),
             swap_next=np.zeros(len(pairs), dtype=np.int64),
             swap_partner=_swap_partners(m, sym),
+            joint_seg=joint_seg,
+            joint_parent=joint_parent,
+            joint_rel0=joint_rel0,
             swap_turn=np.array([False] * len(sym) + [True] * len(turn), dtype=bool),
             order_tie=np.zeros(m, dtype=bool),
             group_start=np.cumsum([0] + [gm.size for _, gm in groups]).astype(np.int64),
@@ -789,6 +810,16 @@ class Labeler:
                 t.stuck_frames = 0
             if t.stuck_frames > cfg.stuck_reinit_s * cfg.rate_hz:
                 self._reinit(t, "stuck_reinits")
+                continue
+            # a fit that turns a joint further than any body can has labels no audit undoes
+            # (the pelvis and thorax turned round on the legs): it boots again
+            if t.joint_seg.size and nb_min_joint_cos(np.asarray(fits2[i].seg2world_R, dtype=np.float64), t.joint_seg,
+                                                     t.joint_parent, t.joint_rel0) < self._pose_cos:
+                t.pose_frames += 1
+            else:
+                t.pose_frames = 0
+            if t.pose_frames > cfg.pose_reinit_s * cfg.rate_hz:
+                self._reinit(t, "pose_reinits")
         # ---- boot / re-initialise the others from the free points
         for i, t in enumerate(self.tracks):
             if t.status == TRACKING:
@@ -1346,6 +1377,7 @@ class Labeler:
         t.bad_frames = 0
         t.root_lost_frames = 0
         t.stuck_frames = 0
+        t.pose_frames = 0
         self.stats["reinits"] += 1
         if reason is not None:
             self.stats[reason] += 1

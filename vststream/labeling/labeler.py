@@ -35,7 +35,10 @@ by at most one subject):
    and toe) is audited the same way when its joints sit far from their mean (``_turn_pairs``).
    When round 2 changes nothing, the first fit stands.
 6. **Re-initialisation**: a subject with too few labeled markers for ``reinit_after_s`` goes
-   back to booting (``boot.py``) from the free points, with its last pose as an extra hypothesis.
+   back to booting (``boot.py``) from the free points, with its last pose as an extra hypothesis;
+   so does one whose root has been unplaced for ``root_lost_reinit_s``, one stuck in a partial
+   labeling (``stuck_reinit_s``) and one whose fit turns a joint further than a body can
+   (``pose_reinit_deg`` for ``pose_reinit_s``).
 
 Points that come with ids (``MarkerFrame.ids`` named by ``MarkerFrame.labels``) skip the
 assignment but are gated against the prediction and the fit like any label: a wrong id is

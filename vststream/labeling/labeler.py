@@ -277,7 +277,7 @@ class _Track:
     stuck_frames: int = 0  # frames in a row stuck in a partial labeling (``LabelerConfig.stuck_fraction``)
     pose_frames: int = 0  # frames in a row with a joint turned past ``LabelerConfig.pose_reinit_deg``
     #: (J,) the segments with a Hinge, HardySpicer or Ball joint, (J,) their parents, and (J, 3, 3)
-    #: each one's orientation relative to its parent in the reference pose (``_turned_joints``)
+    #: each one's orientation relative to its parent in the reference pose (``nb_min_joint_cos``)
     joint_seg: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     joint_parent: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     joint_rel0: FloatArray = field(default_factory=lambda: np.zeros((0, 3, 3)))

@@ -6,7 +6,8 @@ much better known. Turning about that centre keeps each marker's distance to it,
 only be marker m if ``| |p − c| − r_m | < tol`` (a spherical shell). Among the shell candidates,
 the labeling kept is the one with the most markers whose pairwise distances match the model's
 (rigid consistency), ties broken by the distance to the predicted positions; a tie between two
-different labelings is ambiguous and nothing is taken. Distances cannot tell a labeling from its
+different labelings is ambiguous and nothing is taken, unless the two differ only in the order of
+a swap pair's two points (``search_segment_ordered``: the points are taken, the fit decides the order). Distances cannot tell a labeling from its
 mirror image (two wrist markers swapped): a labeling of three or more markers whose handedness about
 the joint centre differs from the model's (``mirrored``) is refused. A single-marker segment is taken only
 when exactly one candidate lies in its shell and on the predicted side of the joint.

@@ -128,6 +128,31 @@ def real_robo() -> Skeleton:
     return compile_model(load(shared_data("vst/cadop-pyCGM/RoboSM.vsk")))
 
 
+def _dropped_stream(skel: Skeleton, *, seed: int, until: int, scored_from: int) -> tuple[FrameProcessor, dict[str, int]]:
+    """RoboSM walking (1 mm noise, no occlusion, no ghosts) with, between frames 60 and 600, a burst
+    of 5-60 dropped frames starting at each frame with probability 0.04 (``bench_recovery.py``'s
+    stream): the processor after frame ``until``, and the frames from ``scored_from`` in which each
+    marker was unlabeled or labeled wrong."""
+    sim = Simulator([("RoboSM", skel)], SimConfig(scenario="walk", rate_hz=RATE_HZ, noise_mm=1.0, occlusion=0.0,
+                                                  ghosts=0, seed=seed))
+    rng = np.random.default_rng(seed)
+    proc = FrameProcessor([("RoboSM", skel)], rate_hz=RATE_HZ)
+    names = list(skel.marker_names)
+    bad: dict[str, int] = {}
+    i = 0
+    while i < until:
+        if 60 < i < 600 and rng.random() < 0.04:
+            i += int(rng.integers(5, 60))  # a burst of dropped frames
+        f = sim.frame(i)
+        proc.process(f.to_marker_frame())
+        if i >= scored_from:
+            want = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)
+            for m in np.flatnonzero(proc.last_labels[0] != want):
+                bad[names[int(m)]] = bad.get(names[int(m)], 0) + 1
+        i += 1
+    return proc, bad
+
+
 def test_a_subject_stuck_in_a_partial_labeling_boots_again(real_robo: Skeleton) -> None:
     """RoboSM walking, with bursts of 5-60 frames dropped in its first 2.5 s (a daemon that fell
     behind on a slow machine). Seed 9 of that stream used to leave the subject with 18 of its 35
@@ -137,24 +162,7 @@ def test_a_subject_stuck_in_a_partial_labeling_boots_again(real_robo: Skeleton) 
     state with its pelvis unlabeled too: the stuck rule boots it again (frame 759), 5 frames before
     the root rule would have (``root_reinits``, frame 764 with the stuck rule off), and every marker
     is right from then on. So the labels here do not depend on the stuck rule; its firing does."""
-    skel = real_robo
-    sim = Simulator([("RoboSM", skel)], SimConfig(scenario="walk", rate_hz=RATE_HZ, noise_mm=1.0, occlusion=0.0,
-                                                  ghosts=0, seed=38))
-    rng = np.random.default_rng(38)
-    proc = FrameProcessor([("RoboSM", skel)], rate_hz=RATE_HZ)
-    names = list(skel.marker_names)
-    bad: dict[str, int] = {}
-    i = 0
-    while i < 1600:
-        if 60 < i < 600 and rng.random() < 0.04:
-            i += int(rng.integers(5, 60))  # a burst of dropped frames
-        f = sim.frame(i)
-        proc.process(f.to_marker_frame())
-        if i >= 1100:
-            want = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)
-            for m in np.flatnonzero(proc.last_labels[0] != want):
-                bad[names[int(m)]] = bad.get(names[int(m)], 0) + 1
-        i += 1
+    proc, bad = _dropped_stream(real_robo, seed=38, until=1600, scored_from=1100)
     assert proc.stats["stuck_reinits"] >= 1 and proc.stats["root_reinits"] == 0
     assert bad == {}, bad
     assert proc.stats["errors"] == 0
@@ -167,24 +175,7 @@ def test_a_wrist_pair_found_in_doubt_of_its_order_is_labeled_right(real_robo: Sk
     pair found both orders equally near its prediction and took neither. The points are right and
     only their order is in doubt, so the search now takes them (``order_ties``) and the pair's swap
     audit settles the order by fit."""
-    skel = real_robo
-    sim = Simulator([("RoboSM", skel)], SimConfig(scenario="walk", rate_hz=RATE_HZ, noise_mm=1.0, occlusion=0.0,
-                                                  ghosts=0, seed=11))
-    rng = np.random.default_rng(11)
-    proc = FrameProcessor([("RoboSM", skel)], rate_hz=RATE_HZ)
-    names = list(skel.marker_names)
-    bad: dict[str, int] = {}
-    i = 0
-    while i < 900:
-        if 60 < i < 600 and rng.random() < 0.04:
-            i += int(rng.integers(5, 60))  # a burst of dropped frames
-        f = sim.frame(i)
-        proc.process(f.to_marker_frame())
-        if i >= 700:
-            want = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)
-            for m in np.flatnonzero(proc.last_labels[0] != want):
-                bad[names[int(m)]] = bad.get(names[int(m)], 0) + 1
-        i += 1
+    proc, bad = _dropped_stream(real_robo, seed=11, until=900, scored_from=700)
     assert proc.stats["order_ties"] >= 1 and proc.stats["swaps_fixed"] >= 1
     assert bad == {}, bad
     assert proc.stats["errors"] == 0
@@ -196,24 +187,7 @@ def test_a_foot_turned_round_on_its_shank_is_labeled_right_again(real_robo: Skel
     shank, held every residual under the rejection limits (8-19 mm) to the end of the take. A
     two-marker group's pair is now audited like a swap pair when its joints sit that far from their
     mean (``turn_doubt_sd2``): both labelings are fitted and the exchange wins."""
-    skel = real_robo
-    sim = Simulator([("RoboSM", skel)], SimConfig(scenario="walk", rate_hz=RATE_HZ, noise_mm=1.0, occlusion=0.0,
-                                                  ghosts=0, seed=6))
-    rng = np.random.default_rng(6)
-    proc = FrameProcessor([("RoboSM", skel)], rate_hz=RATE_HZ)
-    names = list(skel.marker_names)
-    bad: dict[str, int] = {}
-    i = 0
-    while i < 900:
-        if 60 < i < 600 and rng.random() < 0.04:
-            i += int(rng.integers(5, 60))  # a burst of dropped frames
-        f = sim.frame(i)
-        proc.process(f.to_marker_frame())
-        if i >= 700:
-            want = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)
-            for m in np.flatnonzero(proc.last_labels[0] != want):
-                bad[names[int(m)]] = bad.get(names[int(m)], 0) + 1
-        i += 1
+    proc, bad = _dropped_stream(real_robo, seed=6, until=900, scored_from=700)
     assert proc.stats["swaps_fixed"] >= 1
     assert bad == {}, bad
     assert proc.stats["errors"] == 0
@@ -226,24 +200,7 @@ def test_a_subject_fitted_turned_round_on_its_legs_boots_again(real_robo: Skelet
     and it held to the end of the take. No body turns a joint that far: a fit that turns one more
     than ``pose_reinit_deg`` (160°) for ``pose_reinit_s`` now boots the subject again (frame 690),
     and 0.5 s later every marker is right."""
-    skel = real_robo
-    sim = Simulator([("RoboSM", skel)], SimConfig(scenario="walk", rate_hz=RATE_HZ, noise_mm=1.0, occlusion=0.0,
-                                                  ghosts=0, seed=0))
-    rng = np.random.default_rng(0)
-    proc = FrameProcessor([("RoboSM", skel)], rate_hz=RATE_HZ)
-    names = list(skel.marker_names)
-    bad: dict[str, int] = {}
-    i = 0
-    while i < 1000:
-        if 60 < i < 600 and rng.random() < 0.04:
-            i += int(rng.integers(5, 60))  # a burst of dropped frames
-        f = sim.frame(i)
-        proc.process(f.to_marker_frame())
-        if i >= 820:
-            want = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)
-            for m in np.flatnonzero(proc.last_labels[0] != want):
-                bad[names[int(m)]] = bad.get(names[int(m)], 0) + 1
-        i += 1
+    proc, bad = _dropped_stream(real_robo, seed=0, until=1000, scored_from=820)
     assert bad == {}, bad
     assert proc.stats["pose_reinits"] >= 1
     assert proc.stats["errors"] == 0

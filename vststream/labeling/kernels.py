@@ -29,8 +29,8 @@ For ``labeler.py`` (one compiled call instead of 5–20 small numpy calls each):
   ``group_members``: group g's markers are ``group_members[group_start[g] : group_start[g + 1]]``).
 - ``nb_chain_groups``: the per-group tests of ``Labeler._search_lost_chains``.
 - ``nb_mirrored`` / ``nb_shell``: ``reacquire.mirrored`` and the shell test of
-  ``reacquire.search_segment``; ``nb_search_segment`` the whole search (its ``backend="numpy"``
-  is the reference), and ``nb_search_lost_segments`` all of ``Labeler._search_lost_segments``
+  ``reacquire.search_segment``; ``nb_search_segment_ordered`` the whole search (its
+  ``backend="numpy"`` is the reference), and ``nb_search_lost_segments`` all of ``Labeler._search_lost_segments``
   (``Labeler._search_lost_segments_numpy``).
 - ``nb_pairwise_sum``: numpy's pairwise summation order, so means equal numpy's bit for bit.
 
@@ -1104,23 +1104,6 @@ def nb_segment_combos(
 
 
 @njit
-def nb_search_segment(
-    centre: FloatArray, model: FloatArray, points: FloatArray, available: BoolArray, tol_mm: float, cos_min: float,
-    single_max_mm: float, max_candidates: int, max_combinations: int, distinct_ratio: float, chiral_min: float,
-) -> IntArray:  # pragma: no cover - compiled
-    """``reacquire.search_segment`` in one compiled call: (K,) point index per model marker (−1
-    none), or an empty array where it returns None. The same steps in the same order: the shell
-    test (``nb_shell``), at most ``max_candidates`` candidates per marker (nearest to the prediction
-    first, ties in index order), a one-marker segment's single candidate within ``single_max_mm``,
-    the bound on labelings, the enumeration (``nb_segment_combos``), and of the labelings with the
-    most markers the one nearest the prediction unless the second is within ``distinct_ratio``."""
-    partner = np.full(model.shape[0], -1, dtype=np.int64)
-    out, _ = nb_search_segment_ordered(centre, model, points, available, tol_mm, cos_min, single_max_mm,
-                                       max_candidates, max_combinations, distinct_ratio, chiral_min, partner)
-    return out
-
-
-@njit
 def nb_exchanged(a: IntArray, b: IntArray, partner: IntArray) -> int:  # pragma: no cover - compiled
     """Where labelings a and b (K,) differ only by exchanging the points of one swap pair (markers
     x < y with partner[x] == y and partner[y] == x, both labeled): x; else −1."""
@@ -1147,13 +1130,19 @@ def nb_search_segment_ordered(
     single_max_mm: float, max_candidates: int, max_combinations: int, distinct_ratio: float, chiral_min: float,
     partner: IntArray,
 ) -> tuple[IntArray, int]:  # pragma: no cover - compiled
-    """``nb_search_segment`` with the one tie it may break: (labels, tie_at). partner (K,): each
+    """``reacquire.search_segment_ordered`` in one compiled call: (labels, tie_at), labels (K,)
+    point index per model marker (−1 none) or an empty array where it returns None. partner (K,): each
     marker's swap partner in the segment (a pair a half turn exchanges, ``labeler._swap_pairs``),
     −1 none. When the two nearest labelings with the most markers differ only by exchanging the
     points of a swap pair (and no third comes as close), the points are right and only their order
     is in doubt: the nearer order is returned with tie_at = the pair's first marker (its partner is
     the other), for the pair's swap audit to decide by fit; else tie_at is −1. Any other tie is
-    ambiguous, as in ``nb_search_segment``."""
+    ambiguous. The steps, in the order of ``reacquire.search_segment_ordered``'s numpy reference: the
+    shell test (``nb_shell``), at most ``max_candidates`` candidates per marker (nearest to the
+    prediction first, ties in index order), a one-marker segment's single candidate within
+    ``single_max_mm``, the bound on labelings, the enumeration (``nb_segment_combos``), and of the
+    labelings with the most markers the one nearest the prediction unless the second is within
+    ``distinct_ratio``."""
     k = model.shape[0]
     empty = np.empty(0, dtype=np.int64)
     if k == 0:
@@ -1268,7 +1257,7 @@ def nb_search_lost_segments(
 ) -> IntArray:  # pragma: no cover - compiled
     """``Labeler._search_lost_segments`` in one compiled call (``_search_lost_segments_numpy`` is the
     reference): the groups of ``nb_group_selection``, the mirror test of the checked ones, then
-    for every lost, audited or mirrored group in order a ``nb_search_segment`` about its joint
+    for every lost, audited or mirrored group in order a ``nb_search_segment_ordered`` about its joint
     centre among the points not taken (its own and other groups' lone labels competing), its
     labels replaced when the search explains more. lab, taken, miss and pose_doubt are updated
     in place. swap_partner (M,): each marker's swap partner (−1 none); a group found with a swap

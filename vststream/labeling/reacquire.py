@@ -23,7 +23,7 @@ import numpy as np
 import numpy.typing as npt
 
 from vststream.kinematics.tree import JointType, Skeleton
-from vststream.labeling.kernels import nb_search_segment, nb_search_segment_ordered
+from vststream.labeling.kernels import nb_search_segment_ordered
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -57,18 +57,9 @@ def search_segment(
     single_max_mm: a one-marker segment's only shell candidate must also lie this close to its
     prediction (a shell alone is a weak test). Returns None when nothing consistent (and
     unambiguous) is found. backend: "numba" runs the whole search in one compiled call
-    (``kernels.nb_search_segment``: the same steps, order and tests), "numpy" in Python (the
-    reference).
+    (``kernels.nb_search_segment_ordered``: the same steps, order and tests), "numpy" in Python
+    (the reference). It is ``search_segment_ordered`` with no swap pairs, so every tie is ambiguous.
     """
-    if backend == "numba":
-        if model.shape[0] == 0:
-            return None
-        out = nb_search_segment(
-            np.ascontiguousarray(centre, dtype=np.float64), np.ascontiguousarray(model, dtype=np.float64),
-            np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(available, dtype=np.bool_),
-            float(tol_mm), float(np.cos(max_angle_rad)), float(single_max_mm), MAX_CANDIDATES, MAX_COMBINATIONS,
-            DISTINCT_RATIO, CHIRAL_MIN)
-        return out if out.shape[0] else None
     return search_segment_ordered(centre, model, points, available, tol_mm=tol_mm, max_angle_rad=max_angle_rad,
                                   single_max_mm=single_max_mm, backend=backend)[0]
 

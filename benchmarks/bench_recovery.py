@@ -1,7 +1,7 @@
 """Recovery of a real subject file's subject from a stream with frames dropped (issue 4, "zero
 unrecovered losses"), one line per seed.
 
-    python benchmarks/bench_recovery.py [--seeds 0:30] [--model RoboSM.vsk]
+    python benchmarks/bench_recovery.py [--seeds 0:30] [--model RoboSM.vsk] [--after-boots]
 
 The simulator walks the cadop-pyCGM RoboSM subject (a PiG subject file: Thorax and Head joined to
 the Pelvis by Free joints; ``../shared/data``), 1 mm noise, no occlusion, no ghosts, at 240 Hz.
@@ -10,6 +10,10 @@ Between 0.25 s and 2.5 s, each frame starts a burst of 5-60 dropped frames with 
 labeler's quality (median), the markers labeled (fewest) and labeled right (fewest, and the
 percentage of all marker-frames) over frames 1 100-1 600 (from 2.1 s after the last burst), and
 its re-initialisations.
+
+``--after-boots`` drops frames as a daemon on a slow machine does instead: after every boot
+attempt the next 30-90 frames (a boot of 125-375 ms, the frames meanwhile dropped: latest wins),
+over 12 s, scored over the last 2 s (frames 2 400-2 880).
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ from vststream.sim import SimConfig, Simulator, load_model  # noqa: E402
 DATA = ROOT.parent / "shared" / "data"
 
 
-def run(pairs: list, seed: int) -> tuple[float, int, int, float, dict[str, int]]:
+def run(pairs: list, seed: int, after_boots: bool = False) -> tuple[float, int, int, float, dict[str, int]]:
     skel = pairs[0][1]
     sim = Simulator(pairs, SimConfig(scenario="walk", rate_hz=240.0, noise_mm=1.0, occlusion=0.0, ghosts=0, seed=seed))
     rng = np.random.default_rng(seed)
@@ -38,20 +42,25 @@ def run(pairs: list, seed: int) -> tuple[float, int, int, float, dict[str, int]]
     q: list[float] = []
     n_lab: list[int] = []
     n_right: list[int] = []
+    end, scored = (2880, 2400) if after_boots else (1600, 1100)
+    boots = 0
     i = 0
-    while i < 1600:
-        if 60 < i < 600 and rng.random() < 0.04:
+    while i < end:
+        if not after_boots and 60 < i < 600 and rng.random() < 0.04:
             i += int(rng.integers(5, 60))
         f = sim.frame(i)
         pf = proc.process(f.to_marker_frame())
-        if i >= 1100:
+        if i >= scored:
             lab = proc.last_labels[0]
             want = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)
             q.append(pf.subjects[0].quality)
             n_lab.append(int((lab >= 0).sum()))
             n_right.append(int(((lab == want) & (lab >= 0)).sum()))
+        if after_boots and proc.stats["boot_attempts"] > boots:
+            boots = proc.stats["boot_attempts"]
+            i += int(rng.integers(30, 90))  # the frames that came while the boot ran
         i += 1
-    counts = {k: v for k, v in proc.stats.items() if k.endswith("reinits")}
+    counts = {k: v for k, v in proc.stats.items() if k.endswith("reinits") or k.startswith("gap_boots")}
     return float(np.median(q)), min(n_lab), min(n_right), 100.0 * sum(n_right) / (len(n_right) * skel.n_markers), counts
 
 
@@ -59,6 +68,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", default="0:30", help="A:B, half open")
     ap.add_argument("--model", default="RoboSM.vsk", help="a subject file of ../shared/data/vst/cadop-pyCGM")
+    ap.add_argument("--after-boots", action="store_true", help="drop 30-90 frames after every boot attempt instead")
     args = ap.parse_args()
     path = DATA / "vst" / "cadop-pyCGM" / args.model
     if not path.is_file():
@@ -67,12 +77,15 @@ def main() -> int:
     pairs = load_model(str(path))
     n = pairs[0][1].n_markers
     a, b = (int(x) for x in args.seeds.split(":"))
-    print(f"{args.model}: {n} markers; frames 1100-1600 after drops in frames 60-600")
+    if args.after_boots:
+        print(f"{args.model}: {n} markers; frames 2400-2880, 30-90 frames dropped after every boot attempt")
+    else:
+        print(f"{args.model}: {n} markers; frames 1100-1600 after drops in frames 60-600")
     print("seed | quality median | labeled (fewest) | right (fewest) | right % | re-initialisations")
     full = 0
     pcts = []
     for seed in range(a, b):
-        qm, lab, right, pct, counts = run(pairs, seed)
+        qm, lab, right, pct, counts = run(pairs, seed, args.after_boots)
         full += right == n
         pcts.append(pct)
         print(f"{seed:4d} | {qm:14.2f} | {lab:16d} | {right:14d} | {pct:7.2f} | {counts}")

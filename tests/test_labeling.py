@@ -13,7 +13,7 @@ from tests.skeletons import full_body
 from vststream.frames import MarkerFrame
 from vststream.kinematics import Skeleton, forward
 from vststream.labeling.assign import assign, kabsch
-from vststream.labeling.boot import _rot_about, boot, move_root
+from vststream.labeling.boot import _rot_about, boot, move_root, warm_boot
 from vststream.labeling.processor import FrameProcessor, default_solver_factory
 from vststream.labeling.reacquire import search_segment
 
@@ -125,6 +125,41 @@ def test_boot_needs_enough_points(skel: Skeleton) -> None:
     rng = np.random.default_rng(5)
     assert boot(skel, solver, rng.uniform(0, 1000, (3, 3))) is None
     assert boot(skel, solver, np.zeros((0, 3))) is None
+
+
+def test_warm_boot_finds_a_subject_moved_and_turned_from_its_last_pose(skel: Skeleton) -> None:
+    """The last pose, 350 mm and 25° from where the subject is now, every joint ~3° off: found within
+    reach; out of reach, nothing. The warm boot is the full boot's ICP without its cluster search,
+    and it leaves the errors tracking's searches and audits are there to mend (a wrist marker one
+    off, a heel on the ankle's point): here 5 of 6 found on the test body and 6 of 6 on the demo,
+    96 % and 95 % of the visible markers right, 1.1 % and 1.9 % wrong (the full boot: 97-100 %)."""
+    rng = np.random.default_rng(8)
+    solver = default_solver_factory(skel)
+    correct = visible = wrong = found = 0
+    for _ in range(6):
+        q_last = _placed(skel, rng)
+        q_now = q_last + rng.normal(0.0, 0.05, skel.n_dof)
+        q_now[skel.dof_locked] = skel.dof_lock_value[skel.dof_locked]
+        step = rng.normal(0.0, 1.0, 2)
+        step = np.r_[350.0 * step / np.linalg.norm(step), 0.0]
+        centre = forward(skel, q_now).markers[0].mean(axis=0)
+        turn = _rot_about(2, np.radians(25.0))
+        q_now = move_root(skel, q_now, turn, centre - turn @ centre + step)
+        pts, truth = _cloud(skel, q_now, rng)
+        far = pts + np.array([2000.0, 0.0, 0.0])  # the subject 2 m further than it can have gone
+        assert warm_boot(skel, solver, far, q_last, reach_mm=500.0) is None
+        res = warm_boot(skel, solver, pts, q_last, reach_mm=500.0)
+        if res is None:
+            continue
+        found += 1
+        lab = res.labels
+        ok = lab >= 0
+        correct += int(np.sum(truth[lab[ok]] == np.flatnonzero(ok)))
+        wrong += int(np.sum(truth[lab[ok]] != np.flatnonzero(ok)))
+        visible += int(np.sum(truth >= 0))
+    assert found >= 5
+    assert correct / visible >= 0.93
+    assert wrong / visible <= 0.03
 
 
 def test_processor_boots_within_half_a_second(skel: Skeleton) -> None:

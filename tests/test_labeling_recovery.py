@@ -19,6 +19,7 @@ from tests.test_sources_contract import emit
 from vststream.frames import MarkerFrame
 from vststream.kinematics import compile as compile_model
 from vststream.kinematics.tree import Skeleton
+from vststream.labeling.labeler import LabelerConfig
 from vststream.labeling.processor import FrameProcessor
 from vststream.labeling.score import wanted_points
 from vststream.sim import SimConfig, Simulator
@@ -128,7 +129,14 @@ def real_robo() -> Skeleton:
     return compile_model(load(shared_data("vst/cadop-pyCGM/RoboSM.vsk")))
 
 
-def _dropped_stream(skel: Skeleton, *, seed: int, until: int, scored_from: int) -> tuple[FrameProcessor, dict[str, int]]:
+#: The gap handling of 2026-12-24 and before: poses held after a gap of more than 8 frames, no warm
+#: boot. The streams of the rule tests below reached their wrong states through it; the gap
+#: handling of today no longer gets there (``bench_recovery.py``: no re-initialisation in 40 seeds).
+OLD_GAPS = LabelerConfig(max_gap_frames=8, gap_boot=False)
+
+
+def _dropped_stream(skel: Skeleton, *, seed: int, until: int, scored_from: int,
+                    config: LabelerConfig | None = None) -> tuple[FrameProcessor, dict[str, int]]:
     """RoboSM walking (1 mm noise, no occlusion, no ghosts) with, between frames 60 and 600, a burst
     of 5-60 dropped frames starting at each frame with probability 0.04 (``bench_recovery.py``'s
     stream): the processor after frame ``until``, and the frames from ``scored_from`` in which each
@@ -136,7 +144,7 @@ def _dropped_stream(skel: Skeleton, *, seed: int, until: int, scored_from: int) 
     sim = Simulator([("RoboSM", skel)], SimConfig(scenario="walk", rate_hz=RATE_HZ, noise_mm=1.0, occlusion=0.0,
                                                   ghosts=0, seed=seed))
     rng = np.random.default_rng(seed)
-    proc = FrameProcessor([("RoboSM", skel)], rate_hz=RATE_HZ)
+    proc = FrameProcessor([("RoboSM", skel)], rate_hz=RATE_HZ, config=config)
     names = list(skel.marker_names)
     bad: dict[str, int] = {}
     i = 0
@@ -161,8 +169,9 @@ def test_a_subject_stuck_in_a_partial_labeling_boots_again(real_robo: Skeleton) 
     (``order_ties``, ``_turn_pairs``) that stream no longer gets there. Seed 38 reaches the stuck
     state with its pelvis unlabeled too: the stuck rule boots it again (frame 759), 5 frames before
     the root rule would have (``root_reinits``, frame 764 with the stuck rule off), and every marker
-    is right from then on. So the labels here do not depend on the stuck rule; its firing does."""
-    proc, bad = _dropped_stream(real_robo, seed=38, until=1600, scored_from=1100)
+    is right from then on. So the labels here do not depend on the stuck rule; its firing does.
+    It runs with the gap handling of before (``OLD_GAPS``), which got the stream there."""
+    proc, bad = _dropped_stream(real_robo, seed=38, until=1600, scored_from=1100, config=OLD_GAPS)
     assert proc.stats["stuck_reinits"] >= 1 and proc.stats["root_reinits"] == 0
     assert bad == {}, bad
     assert proc.stats["errors"] == 0
@@ -199,8 +208,40 @@ def test_a_subject_fitted_turned_round_on_its_legs_boots_again(real_robo: Skelet
     left for right. About two thirds of the markers stayed labeled, every residual under its limit,
     and it held to the end of the take. No body turns a joint that far: a fit that turns one more
     than ``pose_reinit_deg`` (160°) for ``pose_reinit_s`` now boots the subject again (frame 690),
-    and 0.5 s later every marker is right."""
-    proc, bad = _dropped_stream(real_robo, seed=0, until=1000, scored_from=820)
+    and 0.5 s later every marker is right. With the gap handling of before (``OLD_GAPS``)."""
+    proc, bad = _dropped_stream(real_robo, seed=0, until=1000, scored_from=820, config=OLD_GAPS)
     assert bad == {}, bad
     assert proc.stats["pose_reinits"] >= 1
+    assert proc.stats["errors"] == 0
+
+
+def test_a_daemon_that_drops_the_frames_of_every_boot_tracks_the_subject_again(real_robo: Skeleton) -> None:
+    """A daemon on a slow machine spends 125-375 ms on a boot and drops the frames that came
+    meanwhile (latest wins), so the frame after every boot is 30-90 frames on: RoboSM, walking on,
+    is 150-450 mm from where it was booted. Tracking from the held pose with its tight gates used to
+    label the rear of the pelvis on where the front had been; the subject was booted again (and
+    frames dropped again), and ended in a wrong state (seed 1: 25 of 35 markers right for good, and
+    none of seeds 0-9 right at the end). After a gap that long, the subject is now first looked for
+    about its last pose (``gap_boots``), and every marker is right over the last 2 s."""
+    skel = real_robo
+    sim = Simulator([("RoboSM", skel)], SimConfig(seed=1))
+    rng = np.random.default_rng(1)
+    proc = FrameProcessor([("RoboSM", skel)], rate_hz=RATE_HZ)
+    names = list(skel.marker_names)
+    bad: dict[str, int] = {}
+    i = 0
+    boots = 0
+    while i < 240 * 8:
+        f = sim.frame(i)
+        proc.process(f.to_marker_frame())
+        if i >= 240 * 6:
+            want = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)
+            for m in np.flatnonzero(proc.last_labels[0] != want):
+                bad[names[int(m)]] = bad.get(names[int(m)], 0) + 1
+        i += 1
+        if proc.stats["boot_attempts"] > boots:
+            boots = proc.stats["boot_attempts"]
+            i += int(rng.integers(30, 90))  # the frames that came while the boot ran
+    assert bad == {}, bad
+    assert proc.stats["gap_boots_found"] >= 1
     assert proc.stats["errors"] == 0

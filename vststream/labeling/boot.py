@@ -362,7 +362,7 @@ def _boot_icp(
             q_home = move_root(skel, q_ref, rot_back, t_back)
         ref = forward(skel, q_home).markers[0]
         c0 = ref.mean(axis=0)
-        radius = float(np.sqrt(np.max(np.sum((ref[:, hz] - c0[hz]) ** 2, axis=1)))) + 100.0
+        radius = _body_radius(ref, c0, hz)
         if r < 0:
             cost, rot, trans = _icp(ref, points, np.eye(3), np.zeros(3), cfg)
             if best is None or cost < best[0]:
@@ -378,9 +378,24 @@ def _boot_icp(
     if best is None or not np.isfinite(best[0]):
         return None
     cost, rot, trans, q_home, radius, c0 = best
-    if k > cfg.crowd_factor * m:
+    return _refine_body(skel, solver, points, cfg, q_home, rot, trans, c0, radius, need, cost)
+
+
+def _body_radius(ref: FloatArray, c0: FloatArray, hz: list[int]) -> float:
+    """Horizontal radius of a marker cloud about its centre, plus a margin (mm)."""
+    return float(np.sqrt(np.max(np.sum((ref[:, hz] - c0[hz]) ** 2, axis=1)))) + 100.0
+
+
+def _refine_body(
+    skel: Skeleton, solver: SolverLike, points: FloatArray, cfg: BootConfig, q_home: FloatArray, rot: FloatArray,
+    trans: FloatArray, c0: FloatArray, radius: float, need: int, cost: float,
+) -> BootResult | None:
+    """The refinement of an ICP hypothesis; on a crowded cloud, on the points about its body only."""
+    m = skel.n_markers
+    if points.shape[0] > cfg.crowd_factor * m:
         # more points than one body (a neighbour, ghosts): refine on the points around this body only,
         # so its limbs cannot take a neighbour's markers
+        hz = [a for a in range(3) if a != cfg.up_axis]
         centre = rot @ c0 + trans
         near = np.sum((points[:, hz] - centre[hz]) ** 2, axis=1) <= (cfg.body_window * radius) ** 2
         idx = np.flatnonzero(near)
@@ -391,6 +406,65 @@ def _boot_icp(
             lab = np.where(res.labels >= 0, idx[np.maximum(res.labels, 0)], -1).astype(np.int64)
             return BootResult(labels=lab, fit=res.fit, cost=res.cost, n_labeled=res.n_labeled)
     return _refine_icp(skel, solver, points, cfg, q_home, rot, trans, need, cost)
+
+
+def warm_boot(
+    skel: Skeleton,
+    solver: SolverLike,
+    points: FloatArray,
+    q_last: FloatArray,
+    *,
+    reach_mm: float,
+    cfg: BootConfig | None = None,
+    turns_deg: Sequence[float] = (0.0, 30.0, -30.0),
+    max_centres: int = 2,
+) -> BootResult | None:
+    """Find a subject again about where it was last fitted, after frames it never saw.
+
+    A daemon that fell behind (a boot costs a few hundred ms on a slow machine, and the frames
+    that came meanwhile are dropped) or a burst of frames the cameras never delivered leaves the
+    subject up to ``reach_mm`` from its last pose, its limbs elsewhere: tracking from the held
+    pose with its tight gates labels the rear of the pelvis on where the front was. This is the
+    boot's ICP with the last pose as the only reference, kept in place and heading (turned by
+    ``turns_deg`` about the vertical), tried at the body centres within ``reach_mm`` of it
+    (nearest first, at most ``max_centres``), then the boot's refinement and acceptance. No
+    cluster search: a few ICPs instead of the full boot's ``n_centres`` × ``n_headings``."""
+    cfg = cfg or BootConfig()
+    m = skel.n_markers
+    k = points.shape[0]
+    need = max(cfg.min_markers, int(np.ceil(cfg.accept_fraction * m)))
+    if k < need or m == 0:
+        return None
+    hz = [a for a in range(3) if a != cfg.up_axis]
+    ref = forward(skel, q_last).markers[0]
+    c0 = ref.mean(axis=0)
+    radius = _body_radius(ref, c0, hz)
+    near = np.sum((points[:, hz] - c0[hz]) ** 2, axis=1) <= (reach_mm + radius) ** 2
+    if int(near.sum()) < need:
+        return None
+    centres = [c for c in body_centres(points[near], radius, cfg)
+               if float(np.sum((c[hz] - c0[hz]) ** 2)) <= reach_mm * reach_mm]
+    centres.sort(key=lambda c: float(np.sum((c[hz] - c0[hz]) ** 2)))
+    best: tuple[float, FloatArray, FloatArray] | None = None
+    for centre in centres[:max_centres]:
+        for turn in turns_deg:
+            rot0 = _rot_about(cfg.up_axis, float(np.radians(turn)))
+            cost, rot, trans = _icp(ref, points, rot0, centre - rot0 @ c0, cfg)
+            if best is None or cost < best[0]:
+                best = (cost, rot, trans)
+    if best is None or not np.isfinite(best[0]):
+        return None
+    cost, rot, trans = best
+    res = _refine_body(skel, solver, points, cfg, q_last, rot, trans, c0, radius, need, cost)
+    if res is None:
+        return None
+    for r in free_roots(skel):
+        rm = skel.marker_segment == r
+        if int(rm.sum()) >= 3 and int((res.labels[rm] >= 0).sum()) < 3:
+            # a root placed by fewer than three markers (a pelvis with its front marker on the back
+            # one's point) is vouched for by nothing rigid, and tracking never searches a root again
+            return None
+    return res
 
 
 def _refine_icp(

@@ -39,6 +39,10 @@ by at most one subject):
    so does one whose root has been unplaced for ``root_lost_reinit_s``, one stuck in a partial
    labeling (``stuck_reinit_s``) and one whose fit turns a joint further than a body can
    (``pose_reinit_deg`` for ``pose_reinit_s``).
+7. **After a long gap** (longer than ``gap_boot_s`` and ``max_gap_frames`` frames since the last
+   frame: a daemon that fell behind, frames never delivered), a tracked subject is first looked
+   for about its last pose (``boot.warm_boot``, ``gap_boots``): the held pose's tight gates would
+   label it where it was, not where it is. Tracking goes on as before when that finds nothing.
 
 Points that come with ids (``MarkerFrame.ids`` named by ``MarkerFrame.labels``) skip the
 assignment but are gated against the prediction and the fit like any label: a wrong id is
@@ -57,7 +61,7 @@ import numpy.typing as npt
 
 from vststream.kinematics.tree import JointType, Skeleton
 from vststream.labeling.assign import CHI2_3_999, assign
-from vststream.labeling.boot import BootConfig, SolverLike, boot, free_root
+from vststream.labeling.boot import BootConfig, SolverLike, boot, free_root, warm_boot
 from vststream.labeling.chains import (
     ChainConfig,
     group_parents,
@@ -93,7 +97,7 @@ from vststream.labeling.kernels import (
     nb_update_state,
     nb_valid_points,
 )
-from vststream.labeling.predict import Predictor, prediction_sigma
+from vststream.labeling.predict import MAX_GAP_FRAMES, Predictor, prediction_sigma
 from vststream.labeling.reacquire import (
     CHIRAL_MIN,
     DISTINCT_RATIO,
@@ -201,6 +205,21 @@ class LabelerConfig:
     iterations_round2: int = 2
     alpha: float = 0.7
     boot: BootConfig = field(default_factory=BootConfig)
+    #: frame gaps up to this long are extrapolated over (damped constant velocity, gates widened
+    #: with the gap); longer ones hold the last pose. 8 frames held the pose after a 12-frame gap
+    #: (50 ms: a chain search on a slow machine, in a daemon that drops what came meanwhile), and
+    #: a walking subject was 60 mm on, out of every gate.
+    max_gap_frames: int = MAX_GAP_FRAMES
+    #: after a gap of more than gap_boot_s (and max_gap_frames frames), each tracked subject is first
+    #: looked for about its last pose (``boot.warm_boot``) within gap_reach_mm_s × the gap's
+    #: duration (at least gap_reach_min_mm, at most gap_reach_max_mm); False keeps tracking from the
+    #: held pose. Shorter gaps track from the held pose: a warm boot costs tens of ms on a slow
+    #: machine, and a daemon dropping frames meanwhile must not find a long gap after every one.
+    gap_boot: bool = True
+    gap_boot_s: float = 0.1
+    gap_reach_mm_s: float = 2500.0
+    gap_reach_min_mm: float = 300.0
+    gap_reach_max_mm: float = 3000.0
     #: a lost chain of groups (an arm) is searched at most every this many frames: ``chains.py``.
     chain_every: int = 12
     #: longest chain searched (groups: an arm from the clavicle is 4).
@@ -460,6 +479,8 @@ class Labeler:
             "swaps_fixed": 0,
             "swap_audits": 0,
             "order_ties": 0,
+            "gap_boots": 0,
+            "gap_boots_found": 0,
         }
         self._frame_index = 0
         self._pose_cos = float(np.cos(np.radians(self.config.pose_reinit_deg)))
@@ -510,7 +531,7 @@ class Labeler:
             pair_d=pair_d,
             skel=skel,
             solver=self._solver_factory(skel),
-            predictor=Predictor(skel, alpha=self.config.alpha),
+            predictor=Predictor(skel, alpha=self.config.alpha, max_gap=self.config.max_gap_frames),
             base_sigma=_base_sigma(skel, self.config.sigma_meas_mm),
             seg_markers=seg_markers,
             miss=np.full(m, 10**6, dtype=np.int64),
@@ -561,11 +582,12 @@ class Labeler:
         raise KeyError(f"no subject named {name!r}")
 
     # -- one frame ------------------------------------------------------------------------
-    def _gap(self, frame: int | None) -> int:
+    def _frames_since(self, frame: int | None) -> int:
+        """Capture frames since the last step (1 when frame numbers are unknown or go backwards)."""
         if frame is None or self._last_frame is None:
             return 1
         g = int(frame) - int(self._last_frame)
-        return g if 1 <= g <= 8 else 1
+        return g if g >= 1 else 1
 
     def step(
         self,
@@ -581,7 +603,8 @@ class Labeler:
         cfg = self.config
         points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         n = points.shape[0]
-        gap = self._gap(frame)
+        since = self._frames_since(frame)
+        gap = since if since <= cfg.max_gap_frames else 1  # longer: the held pose (and a warm boot first)
         self._last_frame = frame
         self._frame_index += 1
         self.stats["frames"] += 1
@@ -594,6 +617,17 @@ class Labeler:
         forced_l: list[IntArray | None] = list(forced) if forced is not None else [None] * len(self.tracks)
 
         tracked = [i for i, t in enumerate(self.tracks) if t.status == TRACKING]
+        if since > max(cfg.max_gap_frames, cfg.gap_boot_s * cfg.rate_hz) and cfg.gap_boot and n:
+            # ---- a long gap: each tracked subject looked for about its last pose first
+            found: list[int] = []
+            for i in tracked:
+                blab, ns = self._gap_boot(self.tracks[i], points, claimed, since)
+                solve_ns += ns
+                if blab is not None:
+                    labels[i] = blab
+                    claimed[blab[blab >= 0]] = True
+                    found.append(i)
+            tracked = [i for i in tracked if i not in found]
         # ---- prediction
         preds: dict[int, tuple[FloatArray, FloatArray]] = {}
         for i in tracked:
@@ -1348,6 +1382,29 @@ class Labeler:
         self._start_tracking(t, lab, res.fit)
         return lab, res.fit, ns
 
+    def _gap_boot(self, t: _Track, points: FloatArray, claimed: BoolArray, since: int) -> tuple[IntArray | None, int]:
+        """A tracked subject after ``since`` frames unseen: ``boot.warm_boot`` from its last pose."""
+        cfg = self.config
+        if t.fit is None:
+            return None, 0
+        avail = np.flatnonzero(~claimed)
+        reach = min(max(cfg.gap_reach_mm_s * since / max(cfg.rate_hz, 1.0), cfg.gap_reach_min_mm),
+                    cfg.gap_reach_max_mm)
+        self.stats["gap_boots"] += 1
+        ts = time.perf_counter_ns()
+        try:
+            res = warm_boot(t.skel, t.solver, points[avail], np.asarray(t.fit.q, dtype=np.float64), reach_mm=reach,
+                            cfg=cfg.boot)
+        except (ValueError, np.linalg.LinAlgError, FloatingPointError):
+            res = None
+        ns = time.perf_counter_ns() - ts
+        if res is None:
+            return None, ns
+        self.stats["gap_boots_found"] += 1
+        lab = np.where(res.labels >= 0, avail[np.maximum(res.labels, 0)], -1).astype(np.int64)
+        self._start_tracking(t, lab, res.fit, boot=False)
+        return lab, ns
+
     def _boot_from_ids(self, t: _Track, points: FloatArray, f: IntArray) -> tuple[IntArray | None, Any]:
         from vststream.kinematics.forward import forward
         from vststream.labeling.assign import kabsch
@@ -1385,7 +1442,8 @@ class Labeler:
         if reason is not None:
             self.stats[reason] += 1
 
-    def _start_tracking(self, t: _Track, lab: IntArray, fit: Any) -> None:
+    def _start_tracking(self, t: _Track, lab: IntArray, fit: Any, *, boot: bool = True) -> None:
+        """Track from this labeling and fit (``boot``: counted in ``boots``; a gap's warm boot is not)."""
         t.status = TRACKING
         t.bad_frames = 0
         t.root_lost_frames = 0
@@ -1407,5 +1465,6 @@ class Labeler:
         t.predictor.reset(np.asarray(fit.q, dtype=np.float64), np.asarray(fit.model_markers, dtype=np.float64))
         rms = float(fit.rms_mm)
         t.rms_ema = min(rms, 20.0) if np.isfinite(rms) else 0.0
-        self.stats["boots"] += 1
+        if boot:
+            self.stats["boots"] += 1
         t.booted_once = True

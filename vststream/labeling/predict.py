@@ -27,8 +27,8 @@ BoolArray = npt.NDArray[np.bool_]
 
 #: A rotation step larger than this between two frames is not extrapolated (rad).
 MAX_ROT_STEP_RAD = 0.5
-#: Largest frame gap extrapolated over; longer gaps hold the last pose.
-MAX_GAP_FRAMES = 8
+#: Largest frame gap extrapolated over by default (0.1 s at 240 Hz); longer gaps hold the last pose.
+MAX_GAP_FRAMES = 24
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -40,11 +40,15 @@ class Prediction:
 class Predictor:
     """Damped constant-velocity prediction for one subject (see the module docstring)."""
 
-    def __init__(self, skel: Skeleton, *, alpha: float = 0.7, backend: str = "numba") -> None:
+    def __init__(self, skel: Skeleton, *, alpha: float = 0.7, max_gap: int = MAX_GAP_FRAMES,
+                 backend: str = "numba") -> None:
         if backend not in ("numba", "numpy"):
             raise ValueError(f"Predictor backend must be 'numba' or 'numpy', not {backend!r}")
+        if max_gap < 1:
+            raise ValueError(f"Predictor max_gap must be at least 1 frame, not {max_gap}")
         self.skel = skel
         self.alpha = float(alpha)
+        self.max_gap = int(max_gap)
         self.backend = backend
         self._locked = np.ascontiguousarray(skel.dof_locked, dtype=np.bool_)
         self._lock_value = np.ascontiguousarray(skel.dof_lock_value, dtype=np.float64)
@@ -76,7 +80,7 @@ class Predictor:
 
         frozen_dofs / frozen_markers: entries not measured this frame (segments without labeled
         markers): their velocity is set to zero, never extrapolated from what the prior did."""
-        if self.q is None or self.markers is None or gap > MAX_GAP_FRAMES:
+        if self.q is None or self.markers is None or gap > self.max_gap:
             self.reset(q, markers)
             return
         if self.backend == "numba":
@@ -111,7 +115,7 @@ class Predictor:
     def predict(self, gap: int = 1) -> Prediction:
         if self.q is None or self.q_prev is None or self.markers is None or self.markers_prev is None:
             raise RuntimeError("predict() before the first update")
-        g = float(min(max(gap, 0), MAX_GAP_FRAMES)) * self.alpha
+        g = float(min(max(gap, 0), self.max_gap)) * self.alpha
         if self.backend == "numba":
             q_out = np.empty_like(self.q)
             x_out = np.empty_like(self.markers)

@@ -245,3 +245,37 @@ def test_a_daemon_that_drops_the_frames_of_every_boot_tracks_the_subject_again(r
     assert bad == {}, bad
     assert proc.stats["gap_boots_found"] >= 1
     assert proc.stats["errors"] == 0
+
+
+def test_two_subjects_of_one_model_keep_their_identities_through_the_gaps(demo: Skeleton) -> None:
+    """The demo model twice (A and B, 1 m apart, walking), bursts of dropped frames in the first
+    2.5 s and 30-90 frames dropped after every boot attempt. The warm boots after the gaps find
+    each subject about its own last pose, so each keeps the identity its boot gave it (the boot
+    cannot tell two subjects of one model apart: either identity is right) and every marker of
+    both is right over the last second. With the gap handling of before, 7 644 of the 18 720
+    marker-frames of that second were wrong (and a 10 s version of this stream ended wrong in
+    each of seeds 0-5, with 14-22 re-initialisations each)."""
+    pairs = [("A", demo), ("B", demo)]
+    sim = Simulator(pairs, SimConfig(scenario="walk", seed=0, subject_spacing_mm=1000.0))
+    rng = np.random.default_rng(0)
+    proc = FrameProcessor(pairs, rate_hz=RATE_HZ)
+    wrong = {0: 0, 1: 0}  # wrong marker-frames, with the identities as booted (0) and exchanged (1)
+    i = 0
+    boots = 0
+    while i < 240 * 6:
+        if 60 < i < 600 and rng.random() < 0.04:
+            i += int(rng.integers(5, 60))
+        f = sim.frame(i)
+        proc.process(f.to_marker_frame())
+        if i >= 240 * 5:
+            for perm in (0, 1):
+                for k in range(2):
+                    want = wanted_points(f.point_subject, f.point_marker, k ^ perm, demo.n_markers)
+                    wrong[perm] += int((proc.last_labels[k] != want).sum())
+        if proc.stats["boot_attempts"] > boots:
+            boots = proc.stats["boot_attempts"]
+            i += int(rng.integers(30, 90))
+        i += 1
+    assert min(wrong.values()) == 0, wrong
+    assert proc.stats["gap_boots_found"] >= 2
+    assert proc.stats["errors"] == 0

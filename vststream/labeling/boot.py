@@ -12,6 +12,9 @@
 
 The reference poses are the model's neutral state (``skel.zero_state()``) and, for a
 re-initialisation, the subject's last fitted pose (its root is replaced by each hypothesis).
+
+``warm_boot`` is the same ICP from a tracked subject's last pose only, about where it was: after
+frames it never saw (the labeler's ``gap_boots``), a few hypotheses instead of the full search.
 """
 
 from __future__ import annotations

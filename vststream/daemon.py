@@ -121,9 +121,15 @@ def marker_positions_of(skel: Skeleton) -> dict[str, MarkerPlacement]:
 
 def default_processor_factory(subjects: Sequence[Subject]) -> Processor:
     """The labeler + solver (``vststream.labeling.processor.FrameProcessor``), warmed up."""
+    t0 = time.perf_counter()
+    # the first start compiles the numba kernels here (88-90 s on a slow 2-core VM), with nothing
+    # else to show for it: say so, and how long it took
+    log.info("preparing the labeler and solver (the first start compiles their kernels: a minute or two;"
+             " later starts take seconds)")
     mod = importlib.import_module("vststream.labeling.processor")
     proc: Processor = mod.FrameProcessor([(s.name, s.skeleton) for s in subjects])
     _warm_up(proc, [s.skeleton for s in subjects])
+    log.info("labeler and solver ready in %.1f s", time.perf_counter() - t0)
     for s in subjects:  # start the real stream from nothing
         proc.replace_subject(s.name, s.skeleton)  # type: ignore[attr-defined]
     proc.follow_rate()  # type: ignore[attr-defined]  # the stream's rate, measured from its own frames

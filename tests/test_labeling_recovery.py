@@ -220,9 +220,10 @@ def test_a_daemon_that_drops_the_frames_of_every_boot_tracks_the_subject_again(r
     meanwhile (latest wins), so the frame after every boot is 30-90 frames on: RoboSM, walking on,
     is 150-450 mm from where it was booted. Tracking from the held pose with its tight gates used to
     label the rear of the pelvis on where the front had been; the subject was booted again (and
-    frames dropped again), and ended in a wrong state (seed 1: 25 of 35 markers right for good, and
-    none of seeds 0-9 right at the end). After a gap that long, the subject is now first looked for
-    about its last pose (``gap_boots``), and every marker is right over the last 2 s."""
+    frames dropped again), and ended in a wrong state: here RASI, LPSI and RPSI wrong on every frame
+    of the last 2 s (``bench_recovery.py --after-boots``: none of seeds 0-3 right). After a gap that
+    long, the subject is now first looked for about its last pose (``gap_boots``), and every marker
+    is right over the last 2 s."""
     skel = real_robo
     sim = Simulator([("RoboSM", skel)], SimConfig(seed=1))
     rng = np.random.default_rng(1)

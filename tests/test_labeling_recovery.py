@@ -132,7 +132,7 @@ def real_robo() -> Skeleton:
 #: The gap handling of 2026-12-24 and before: poses held after a gap of more than 8 frames, no warm
 #: boot. The streams of the rule tests below reached their wrong states through it; the gap
 #: handling of today no longer gets there (``bench_recovery.py``: no re-initialisation in 40 seeds).
-OLD_GAPS = LabelerConfig(max_gap_frames=8, gap_boot=False)
+OLD_GAPS = LabelerConfig(max_gap_s=8 / RATE_HZ, gap_boot=False)
 
 
 def _dropped_stream(skel: Skeleton, *, seed: int, until: int, scored_from: int,

@@ -39,7 +39,7 @@ by at most one subject):
    so does one whose root has been unplaced for ``root_lost_reinit_s``, one stuck in a partial
    labeling (``stuck_reinit_s``) and one whose fit turns a joint further than a body can
    (``pose_reinit_deg`` for ``pose_reinit_s``).
-7. **After a long gap** (longer than ``gap_boot_s`` and ``max_gap_frames`` frames since the last
+7. **After a long gap** (longer than ``gap_boot_s`` and ``max_gap_s`` since the last
    frame: a daemon that fell behind, frames never delivered), a tracked subject is first looked
    for about its last pose (``boot.warm_boot``, ``gap_boots``): the held pose's tight gates would
    label it where it was, not where it is. Tracking goes on as before when that finds nothing.
@@ -97,7 +97,7 @@ from vststream.labeling.kernels import (
     nb_update_state,
     nb_valid_points,
 )
-from vststream.labeling.predict import MAX_GAP_FRAMES, Predictor, prediction_sigma
+from vststream.labeling.predict import Predictor, prediction_sigma
 from vststream.labeling.reacquire import (
     CHIRAL_MIN,
     DISTINCT_RATIO,
@@ -205,12 +205,12 @@ class LabelerConfig:
     iterations_round2: int = 2
     alpha: float = 0.7
     boot: BootConfig = field(default_factory=BootConfig)
-    #: frame gaps up to this long are extrapolated over (damped constant velocity, gates widened
-    #: with the gap); longer ones hold the last pose. 8 frames held the pose after a 12-frame gap
-    #: (50 ms: a chain search on a slow machine, in a daemon that drops what came meanwhile), and
-    #: a walking subject was 60 mm on, out of every gate.
-    max_gap_frames: int = MAX_GAP_FRAMES
-    #: after a gap of more than gap_boot_s (and max_gap_frames frames), each tracked subject is first
+    #: frame gaps up to this long (s: 24 frames at 240 Hz, 100 at 1 kHz) are extrapolated over
+    #: (damped constant velocity, gates widened with the gap); longer ones hold the last pose. 8
+    #: frames at 240 Hz held the pose after a 12-frame gap (50 ms: a chain search on a slow machine,
+    #: in a daemon that drops what came meanwhile), and a walking subject was 60 mm on, out of every gate.
+    max_gap_s: float = 0.1
+    #: after a gap of more than gap_boot_s (and max_gap_s), each tracked subject is first
     #: looked for about its last pose (``boot.warm_boot``) within gap_reach_mm_s × the gap's
     #: duration (at least gap_reach_min_mm, at most gap_reach_max_mm); False keeps tracking from the
     #: held pose. Shorter gaps track from the held pose: a warm boot costs tens of ms on a slow
@@ -531,7 +531,7 @@ class Labeler:
             pair_d=pair_d,
             skel=skel,
             solver=self._solver_factory(skel),
-            predictor=Predictor(skel, alpha=self.config.alpha, max_gap=self.config.max_gap_frames),
+            predictor=Predictor(skel, alpha=self.config.alpha, max_gap=self._max_gap_frames()),
             base_sigma=_base_sigma(skel, self.config.sigma_meas_mm),
             seg_markers=seg_markers,
             miss=np.full(m, 10**6, dtype=np.int64),
@@ -572,6 +572,12 @@ class Labeler:
     def set_rate(self, rate_hz: float) -> None:
         """Convert times with this capture rate (Hz) from the next frame on."""
         self.config = replace(self.config, rate_hz=float(rate_hz))
+        for t in self.tracks:
+            t.predictor.max_gap = self._max_gap_frames()
+
+    def _max_gap_frames(self) -> int:
+        """``max_gap_s`` in frames at the current rate (at least 1)."""
+        return max(1, round(self.config.max_gap_s * self.config.rate_hz))
 
     def replace_subject(self, name: str, skel: Skeleton) -> None:
         """Swap a subject's model (calibration); it boots again on the new model."""
@@ -604,7 +610,8 @@ class Labeler:
         points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         n = points.shape[0]
         since = self._frames_since(frame)
-        gap = since if since <= cfg.max_gap_frames else 1  # longer: the held pose (and a warm boot first)
+        max_gap = self._max_gap_frames()
+        gap = since if since <= max_gap else 1  # longer: the held pose (and a warm boot first)
         self._last_frame = frame
         self._frame_index += 1
         self.stats["frames"] += 1
@@ -617,7 +624,7 @@ class Labeler:
         forced_l: list[IntArray | None] = list(forced) if forced is not None else [None] * len(self.tracks)
 
         tracked = [i for i, t in enumerate(self.tracks) if t.status == TRACKING]
-        if since > max(cfg.max_gap_frames, cfg.gap_boot_s * cfg.rate_hz) and cfg.gap_boot and n:
+        if since > max(max_gap, cfg.gap_boot_s * cfg.rate_hz) and cfg.gap_boot and n:
             # ---- a long gap: each tracked subject looked for about its last pose first
             found: list[int] = []
             for i in tracked:

@@ -27,7 +27,8 @@ BoolArray = npt.NDArray[np.bool_]
 
 #: A rotation step larger than this between two frames is not extrapolated (rad).
 MAX_ROT_STEP_RAD = 0.5
-#: Largest frame gap extrapolated over by default (0.1 s at 240 Hz); longer gaps hold the last pose.
+#: Largest frame gap extrapolated over by default (0.1 s at 240 Hz; the labeler sets it from its
+#: ``max_gap_s`` and rate); longer gaps hold the last pose.
 MAX_GAP_FRAMES = 24
 
 

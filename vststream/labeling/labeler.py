@@ -346,6 +346,12 @@ class _Track:
     no_skip: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (M,) all False (nb_observed)
 
 
+def _on_points(labels: IntArray, idx: IntArray) -> IntArray:
+    """A boot's labels (indices into ``points[idx]``) as indices into ``points``; -1 stays -1."""
+    out: IntArray = np.where(labels >= 0, idx[np.maximum(labels, 0)], -1).astype(np.int64)
+    return out
+
+
 def _stack(parts: list[tuple[FloatArray, FloatArray]]) -> tuple[FloatArray, FloatArray]:
     """The rows of every tracked subject, one after another: (positions (k, 3), sigmas (k,))."""
     if len(parts) == 1:
@@ -573,7 +579,7 @@ class Labeler:
         """Convert times with this capture rate (Hz) from the next frame on."""
         self.config = replace(self.config, rate_hz=float(rate_hz))
         for t in self.tracks:
-            t.predictor.max_gap = self._max_gap_frames()
+            t.predictor.max_gap = self._max_gap_frames()  # the one limit step() reads too
 
     def _max_gap_frames(self) -> int:
         """``max_gap_s`` in frames at the current rate (at least 1)."""
@@ -610,7 +616,7 @@ class Labeler:
         points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         n = points.shape[0]
         since = self._frames_since(frame)
-        max_gap = self._max_gap_frames()
+        max_gap = self.tracks[0].predictor.max_gap if self.tracks else self._max_gap_frames()
         gap = since if since <= max_gap else 1  # longer: the held pose (and a warm boot first)
         self._last_frame = frame
         self._frame_index += 1
@@ -1385,7 +1391,7 @@ class Labeler:
             t.boot_fails += 1
             t.next_boot_frame = self._frame_index + max(1, int(wait_s * cfg.rate_hz))
             return None, None, ns
-        lab = np.where(res.labels >= 0, avail[np.maximum(res.labels, 0)], -1).astype(np.int64)
+        lab = _on_points(res.labels, avail)
         self._start_tracking(t, lab, res.fit)
         return lab, res.fit, ns
 
@@ -1408,7 +1414,7 @@ class Labeler:
         if res is None:
             return None, ns
         self.stats["gap_boots_found"] += 1
-        lab = np.where(res.labels >= 0, avail[np.maximum(res.labels, 0)], -1).astype(np.int64)
+        lab = _on_points(res.labels, avail)
         self._start_tracking(t, lab, res.fit, boot=False)
         return lab, ns
 

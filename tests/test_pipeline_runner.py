@@ -365,8 +365,15 @@ def test_the_daemon_gives_its_pipeline_the_configured_stale_threshold() -> None:
     assert asyncio.run(both()) == (STALE_AFTER_US, 50_000)
 
 
+#: The staleness threshold of the callback streams below unless a test is about staleness: a loop
+#: descheduled for more than 20 ms on a busy 2-core machine (seen in CI: 3 frames of 60) would have
+#: frames judged stale and dropped, by design, where these tests check routing and order.
+KEEP_STALE_US = 5_000_000
+
+
 async def _udp_stream(mode: str, n: int, gap_s: float, lag_of: Callable[[int], int] = lambda i: 0, burst: range = range(0),
-                      raw_taps: tuple[Callable[[MarkerFrame], None], ...] = ()) -> tuple[list[int], Registry, Pipeline]:
+                      raw_taps: tuple[Callable[[MarkerFrame], None], ...] = (),
+                      stale_after_us: int = KEEP_STALE_US) -> tuple[list[int], Registry, Pipeline]:
     """``n`` VSTM datagrams over loopback into a real ``UdpSource``, ``gap_s`` apart (those in
     ``burst`` sent back to back, as a socket buffer hands them over after a stall), frame i's
     capture time ``lag_of(i)`` µs before it is sent: the frame numbers published, the metrics and
@@ -389,11 +396,12 @@ async def _udp_stream(mode: str, n: int, gap_s: float, lag_of: Callable[[int], i
                     await asyncio.sleep(gap_s)
                 tx.sendto(vstm.encode(pts, frame=i, t_capture_us=now_us() - lag_of(i)), ("127.0.0.1", port))
 
-    return await _callback_stream("udp://127.0.0.1:0", send, mode, raw_taps)
+    return await _callback_stream("udp://127.0.0.1:0", send, mode, raw_taps, stale_after_us)
 
 
 async def _callback_stream(url: str, send: Callable[[Pipeline], Awaitable[None]], mode: str = "inline",
-                           raw_taps: tuple[Callable[[MarkerFrame], None], ...] = ()) -> tuple[list[int], Registry, Pipeline]:
+                           raw_taps: tuple[Callable[[MarkerFrame], None], ...] = (),
+                           stale_after_us: int = KEEP_STALE_US) -> tuple[list[int], Registry, Pipeline]:
     """A real source from ``url`` (``open_source``) in a pipeline with the echo processor while
     ``send(pipe)`` feeds it: the frame numbers published, the metrics and the pipeline."""
     from vststream.sources.registry import open_source
@@ -403,7 +411,7 @@ async def _callback_stream(url: str, send: Callable[[Pipeline], Awaitable[None]]
     pipe = Pipeline(
         sources=[SourceSlot(url=url, factory=lambda: open_source(url))],
         routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))], publishers=[out], metrics=reg,
-        restart_sources=False, processing=mode, raw_taps=raw_taps,
+        restart_sources=False, processing=mode, raw_taps=raw_taps, stale_after_us=stale_after_us,
     )
     await _run(pipe, 0.2, during=lambda: send(pipe))
     return [f.frame for f in out.frames], reg, pipe
@@ -418,11 +426,13 @@ async def test_udp_frames_are_processed_in_the_receive_callback_in_order() -> No
     assert reg.get("vststream_frames_inline_total") == 60
     assert reg.get("vststream_frames_in_total", source="udp://127.0.0.1:0") == 60
     # "auto" starts in the worker (a boot would be slow) and comes to the loop after a cheap frame
-    got, reg, pipe = await _udp_stream("auto", 60, 0.003)
+    # (10 ms apart on the worker routes: a worker thread woken late must not see a third frame
+    # queued, which latest-wins would drop)
+    got, reg, pipe = await _udp_stream("auto", 60, 0.01)
     assert got == list(range(60))
     assert 55 <= pipe.frames_direct < 60
     # a worker-only route never runs a frame in the callback
-    got, reg, pipe = await _udp_stream("thread", 30, 0.003)
+    got, reg, pipe = await _udp_stream("thread", 30, 0.01)
     assert got == list(range(30)) and pipe.frames_direct == 0
 
 
@@ -443,7 +453,8 @@ async def test_udp_backlog_is_drained_as_before_each_frame_judged_stale_once() -
         judged.clear()
         Pipeline._stale = counting  # type: ignore[method-assign]
         try:
-            got, reg, pipe = await _udp_stream(mode, 40, 0.003, lambda i: 100_000 if 20 <= i < 30 else 0, range(20, 30))
+            got, reg, pipe = await _udp_stream(mode, 40, 0.003, lambda i: 100_000 if 20 <= i < 30 else 0, range(20, 30),
+                                               stale_after_us=STALE_AFTER_US)
         finally:
             Pipeline._stale = orig  # type: ignore[method-assign]
         assert set(got) == set(range(40)) - set(range(20, 29)), mode
@@ -463,9 +474,9 @@ async def test_a_failing_raw_tap_costs_no_frame_on_either_path() -> None:
 
     out = Collect()
     pipe = Pipeline(
-        sources=[SourceSlot(url="list://a", factory=lambda: ListSource(_frames(20), gap_s=0.002))],
+        sources=[SourceSlot(url="list://a", factory=lambda: ListSource(_frames(20), gap_s=0.01))],
         routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))], publishers=[out], metrics=Registry(),
-        restart_sources=False, raw_taps=[bad_tap],
+        restart_sources=False, raw_taps=[bad_tap], stale_after_us=KEEP_STALE_US,
     )
     await _run(pipe, 0.5)
     assert [f.frame for f in out.frames] == list(range(20)) and pipe.tap_errors == 20

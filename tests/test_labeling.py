@@ -303,3 +303,34 @@ def test_replace_subject_and_skeletons() -> None:
         proc.replace_subject("C", skel)
     with pytest.raises(ValueError):
         FrameProcessor([("A", skel), ("A", skel)])
+
+
+def test_subject_stats_count_each_subject_on_its_own() -> None:
+    """Two subjects, one in view: its boot, its gap boot after 0.2 s of frames dropped and its quality are
+    its own; the absent one has none and is not tracked; per event, the subjects' counts add up to
+    the labeler's (what the daemon's ``vststream_subject_*`` metrics show)."""
+    from vststream.labeling.labeler import SUBJECT_EVENTS
+
+    demo = _demo()
+    rng = np.random.default_rng(3)
+    proc = FrameProcessor([("B", full_body()), ("A", demo)], rate_hz=240)  # the absent one first
+    assert {n: r["quality"] for n, r in proc.subject_stats().items()} == {"B": 0.0, "A": 0.0}
+    q = _placed(demo, rng)
+    i = 0
+    for _ in range(60):
+        proc.process(MarkerFrame.create(_cloud(demo, q, rng, ghosts=2)[0], frame=i))
+        i += 1
+    st = proc.subject_stats()
+    assert st["A"]["tracking"] == 1 and st["A"]["boots"] == 1 and st["A"]["quality"] > 0.5
+    assert st["B"]["tracking"] == 0 and st["B"]["boots"] == 0 and st["B"]["quality"] == 0.0
+    assert st["A"]["gap_boots"] == 0
+    i += 48  # 0.2 s of frames the stream dropped
+    for _ in range(10):
+        proc.process(MarkerFrame.create(_cloud(demo, q, rng, ghosts=2)[0], frame=i))
+        i += 1
+    st = proc.subject_stats()
+    assert st["A"]["gap_boots"] == 1 and st["A"]["gap_boots_found"] == 1 and st["A"]["tracking"] == 1
+    assert st["B"]["gap_boots"] == 0 and st["B"]["boots"] == 0
+    assert set(SUBJECT_EVENTS) | {"tracking", "quality"} == set(st["A"]) == set(st["B"])
+    for key in SUBJECT_EVENTS:
+        assert st["A"][key] + st["B"][key] == proc.stats[key], key

@@ -62,6 +62,23 @@ def metric(body: str, name: str) -> float:
     return total
 
 
+def subject_tracked(port: int, subject: str = "Demo", timeout_s: float = 60.0) -> str:
+    """``/metrics`` once it says ``subject`` is tracked (asserted within ``timeout_s``), checked for
+    the labeler's per-subject figures: booted at least once, quality of a tracked subject."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        status, body = http_get(port, "/metrics")
+        assert status == 200
+        if metric(body, f'vststream_subject_tracking{{subject="{subject}"}}') == 1:
+            break
+        assert time.monotonic() < deadline, body[-3000:]
+        time.sleep(0.5)
+    assert metric(body, f'vststream_subject_events_total{{event="boots",subject="{subject}"}}') >= 1
+    assert metric(body, f'vststream_subject_events_total{{event="boot_attempts",subject="{subject}"}}') >= 1
+    assert 0.5 < metric(body, f'vststream_subject_quality{{subject="{subject}"}}') <= 1.0
+    return body
+
+
 async def frames_from(url: str, n: int, timeout_s: float = 20.0, **kw: object) -> list[int]:
     got: list[int] = []
     async with Client(url, reconnect=False, **kw) as c:  # type: ignore[arg-type]
@@ -104,6 +121,8 @@ async def test_streams_frames_and_reports_health(live: tuple[DaemonProcess, int]
     status, body = await asyncio.to_thread(http_get, d.ws_port, "/metrics")
     assert status == 200 and metric(body, "vststream_frames_out_total") > 0
     assert "vststream_stage_latency_us_bucket" in body
+    # the labeler's own figures, per subject: why a subject's quality fell is on /metrics
+    await asyncio.to_thread(subject_tracked, d.ws_port)
 
 
 async def test_wrong_token_is_refused_before_upgrade(live: tuple[DaemonProcess, int]) -> None:
@@ -397,6 +416,8 @@ def test_processing_in_a_child_process_streams_and_stops() -> None:
             return out
 
         got = asyncio.run(asyncio.wait_for(read(), 120))
+        # the child's per-subject figures reach the parent's /metrics (sent with frames' answers)
+        subject_tracked(d.ws_port)
     finally:
         code, out = d.stop()
     assert code == 0, out

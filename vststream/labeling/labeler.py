@@ -122,6 +122,12 @@ _NO_FORCED = np.zeros(0, dtype=np.int64)
 #: Subject states.
 BOOTING = 0
 TRACKING = 1
+#: The labeler's counters kept per subject as well (``Labeler.subject_stats``, the daemon's
+#: ``vststream_subject_events_total``): what tells an operator why a subject's quality fell.
+SUBJECT_EVENTS = (
+    "boots", "boot_attempts", "reinits", "root_reinits", "stuck_reinits", "pose_reinits",
+    "gap_boots", "gap_boots_found", "lost_events", "reacquisitions", "wrong_ids",
+)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -343,6 +349,8 @@ class _Track:
     chain_next: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (G,) next chain search
     chain_fail: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (G,) searches in vain
     q_zero: FloatArray = field(default_factory=lambda: np.zeros(0))  # (D,) the reference joint state
+    #: this subject's share of the labeler's counters named in ``SUBJECT_EVENTS``
+    events: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SUBJECT_EVENTS, 0))
     no_skip: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (M,) all False (nb_observed)
 
 
@@ -663,7 +671,7 @@ class Labeler:
                 )
                 d2 = np.sum((points[f[idx]] - preds[i][1][idx]) ** 2, axis=1) / sig**2
                 good = d2 < cfg.gate_chi2
-                self.stats["wrong_ids"] += int((~good).sum())
+                self._count(t, "wrong_ids", int((~good).sum()))
                 take = idx[good]
                 labels[i][take] = f[take]
                 claimed[f[take]] = True
@@ -716,7 +724,7 @@ class Labeler:
                 d2 = np.sum((points[lab[fm]] - x) ** 2, axis=1) / (2.0 * sig) ** 2
                 bad = fm[d2 >= cfg.gate_chi2]
                 if bad.size:
-                    self.stats["wrong_ids"] += int(bad.size)
+                    self._count(t, "wrong_ids", int(bad.size))
                     claimed2[lab[bad]] = False
                     lab[bad] = -1
         # unambiguous round-1 labels stand (the residual test after the fit is as tight as the
@@ -817,7 +825,7 @@ class Labeler:
                         t.miss[sm] = np.maximum(t.miss[sm], cfg.reacq_after_frames + 10)
                         if not t.seg_lost[int(s)]:
                             t.seg_lost[int(s)] = True
-                            self.stats["lost_events"] += 1
+                            self._count(t, "lost_events")
                 rej = bad & (lab >= 0)
                 self.stats["rejected"] += int(rej.sum())
                 lab[rej] = -1
@@ -1326,7 +1334,7 @@ class Labeler:
             t.seg_lost, t.miss, t.resid_ms, frozen_dofs, frozen_markers,
         )
         if n_back:
-            self.stats["reacquisitions"] += int(n_back)
+            self._count(t, "reacquisitions", int(n_back))
         if rms == rms:  # not NaN: some labeled marker had a residual
             t.rms_ema = rms if t.rms_ema == 0.0 else 0.95 * t.rms_ema + 0.05 * rms
         q = np.asarray(fit.q, dtype=np.float64)
@@ -1376,7 +1384,7 @@ class Labeler:
         if avail.size < max(cfg.boot.min_markers, int(np.ceil(cfg.boot.accept_fraction * m))):
             t.next_boot_frame = self._frame_index + max(1, int(cfg.boot_retry_s * cfg.rate_hz))
             return None, None, 0
-        self.stats["boot_attempts"] += 1
+        self._count(t, "boot_attempts")
         ts = time.perf_counter_ns()
         refs = [np.asarray(t.fit.q, dtype=np.float64)] if t.fit is not None else []
         try:
@@ -1403,7 +1411,7 @@ class Labeler:
         avail = np.flatnonzero(~claimed)
         reach = min(max(cfg.gap_reach_mm_s * since / max(cfg.rate_hz, 1.0), cfg.gap_reach_min_mm),
                     cfg.gap_reach_max_mm)
-        self.stats["gap_boots"] += 1
+        self._count(t, "gap_boots")
         ts = time.perf_counter_ns()
         try:
             res = warm_boot(t.skel, t.solver, points[avail], np.asarray(t.fit.q, dtype=np.float64), reach_mm=reach,
@@ -1413,7 +1421,7 @@ class Labeler:
         ns = time.perf_counter_ns() - ts
         if res is None:
             return None, ns
-        self.stats["gap_boots_found"] += 1
+        self._count(t, "gap_boots_found")
         lab = _on_points(res.labels, avail)
         self._start_tracking(t, lab, res.fit, boot=False)
         return lab, ns
@@ -1436,13 +1444,22 @@ class Labeler:
         res = np.asarray(fit.residuals, dtype=np.float64)
         bad = (lab >= 0) & np.isfinite(res) & (res > max(self.config.reject_floor_mm * 3.0, 25.0))
         if bad.any():
-            self.stats["wrong_ids"] += int(bad.sum())
+            self._count(t, "wrong_ids", int(bad.sum()))
             lab[bad] = -1
             fit = self._fit_labels(t, lab, points, np.asarray(fit.q), 10)
         if not np.isfinite(float(fit.rms_mm)) or float(fit.rms_mm) > self.config.boot.accept_rms_mm * 2:
             return None, None
         self._start_tracking(t, lab, fit)
         return lab, fit
+
+    def _count(self, t: _Track, event: str, n: int = 1) -> None:
+        """Count ``n`` ``event``s of subject ``t``: in ``stats`` and in the subject's own ``events``."""
+        self.stats[event] += n
+        t.events[event] += n
+
+    def subject_stats(self) -> dict[str, dict[str, int]]:
+        """Per subject: its ``SUBJECT_EVENTS`` counters since start and ``tracking`` (1 or 0, now)."""
+        return {t.name: {**t.events, "tracking": int(t.status == TRACKING)} for t in self.tracks}
 
     def _reinit(self, t: _Track, reason: str | None) -> None:
         """Send a tracked subject back to booting (counted in ``reinits`` and in ``reason``)."""
@@ -1451,9 +1468,9 @@ class Labeler:
         t.root_lost_frames = 0
         t.stuck_frames = 0
         t.pose_frames = 0
-        self.stats["reinits"] += 1
+        self._count(t, "reinits")
         if reason is not None:
-            self.stats[reason] += 1
+            self._count(t, reason)
 
     def _start_tracking(self, t: _Track, lab: IntArray, fit: Any, *, boot: bool = True) -> None:
         """Track from this labeling and fit (``boot``: counted in ``boots``; a gap's warm boot is not)."""
@@ -1479,5 +1496,5 @@ class Labeler:
         rms = float(fit.rms_mm)
         t.rms_ema = min(rms, 20.0) if np.isfinite(rms) else 0.0
         if boot:
-            self.stats["boots"] += 1
+            self._count(t, "boots")
         t.booted_once = True

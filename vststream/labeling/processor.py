@@ -92,6 +92,7 @@ class FrameProcessor:
         self._frames = 0
         self._static: list[dict[str, Any]] = []
         self._last_labels: list[IntArray] = [np.full(s.n_markers, -1, dtype=np.int64) for _, s in subs]
+        self._last_subjects: tuple[SubjectPose, ...] = ()
         self._rebuild_static()
 
     # -- public API -----------------------------------------------------------------------
@@ -129,6 +130,18 @@ class FrameProcessor:
         out["frames"] = self._frames
         out["wrong_ids_caught"] = out.get("wrong_ids", 0)
         out["subjects_tracking"] = sum(1 for t in self._labeler.tracks if t.status == 1)
+        return out
+
+    def subject_stats(self) -> dict[str, dict[str, float]]:
+        """Per subject: the labeler's ``SUBJECT_EVENTS`` counters since start, ``tracking`` (1 or
+        0) and the ``quality`` of the last frame (0 before any). What the daemon's ``/metrics``
+        shows per subject."""
+        out: dict[str, dict[str, float]] = {}
+        quality = {s.name: s.quality for s in self._last_subjects}
+        for name, ev in self._labeler.subject_stats().items():
+            row: dict[str, float] = dict(ev)
+            row["quality"] = float(quality.get(name, 0.0))
+            out[name] = row
         return out
 
     @property
@@ -173,6 +186,7 @@ class FrameProcessor:
             unl = np.zeros((0, 3))
             latency.setdefault("label", 0)
             latency.setdefault("solve", 0)
+        self._last_subjects = subjects
         return PoseFrame(
             frame=int(frame.frame),
             t_capture_us=int(frame.t_capture_us),

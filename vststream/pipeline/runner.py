@@ -195,6 +195,11 @@ def declare_metrics(reg: Registry) -> None:
     reg.declare("vststream_process_errors_total", "counter", "Frames the processor raised on (dropped).")
     reg.declare("vststream_stage_latency_us", "histogram",
                 "Per-stage latency of published frames, µs (stage fanout: handing one frame to every publisher).")
+    reg.declare("vststream_subject_events_total", "counter",
+                "Labeler events per subject and event: boots, boot_attempts, reinits (with root_, stuck_ and "
+                "pose_reinits among them), gap_boots(_found), lost_events, reacquisitions, wrong_ids.")
+    reg.declare("vststream_subject_tracking", "gauge", "1 while the subject is tracked, 0 while it is being booted.")
+    reg.declare("vststream_subject_quality", "gauge", "The subject's quality in [0, 1] in the last frame processed.")
 
 
 class Pipeline:
@@ -745,6 +750,23 @@ class Pipeline:
         m.set("vststream_stale_dropped_total", self.dropped_stale)
         for slot in self.slots:
             m.set("vststream_frames_in_total", slot.frames, source=slot.url)
+        for route in self.routes:
+            stats_fn = getattr(route.processor, "subject_stats", None)
+            if stats_fn is None:
+                continue
+            try:
+                per_subject = stats_fn()
+            except Exception:  # a processor's bookkeeping must not break /metrics
+                log.exception("subject_stats of %s failed", type(route.processor).__name__)
+                continue
+            for name, row in per_subject.items():
+                for key, v in row.items():
+                    if key == "tracking":
+                        m.set("vststream_subject_tracking", v, subject=name)
+                    elif key == "quality":
+                        m.set("vststream_subject_quality", v, subject=name)
+                    else:
+                        m.set("vststream_subject_events_total", v, subject=name, event=key)
         for slot in self.slots:
             src = slot.source
             if src is None:

@@ -18,6 +18,7 @@ import gc
 import logging
 import multiprocessing as mp
 import threading
+import time
 import traceback
 from collections import deque
 from collections.abc import Callable
@@ -35,6 +36,9 @@ STOP_TIMEOUT_S = 0.5
 START_TIMEOUT_S = 120.0
 #: Young-generation threshold of the garbage collector in the child (Python's default is 700).
 CHILD_GC_GEN0_THRESHOLD = 10_000
+#: The child adds its processor's ``subject_stats()`` to a frame's answer at most this often (s):
+#: the parent's ``/metrics`` shows them that fresh, at no cost to the other frames.
+STATS_EVERY_S = 0.5
 
 
 class ProcessorFailed(RuntimeError):
@@ -55,6 +59,8 @@ def _worker_main(conn: Connection, factory: Callable[..., Any], args: tuple[Any,
     _, g1, g2 = gc.get_threshold()
     gc.set_threshold(CHILD_GC_GEN0_THRESHOLD, g1, g2)
     conn.send(("ready", None))
+    stats_fn = getattr(proc, "subject_stats", None)
+    stats_due = 0.0  # time.monotonic() of the next answer that carries them
     while True:
         try:
             msg = conn.recv()
@@ -62,12 +68,15 @@ def _worker_main(conn: Connection, factory: Callable[..., Any], args: tuple[Any,
             return
         kind = msg[0]
         try:
-            if kind == "frame":
-                conn.send(("ok", proc.process(msg[1])))
-            elif kind == "frame_timed":  # the pipeline's asyncio path: also when process() ran
+            if kind in ("frame", "frame_timed"):  # "frame_timed", the asyncio path: also when process() ran
                 t0 = now_us()
                 pose = proc.process(msg[1])
-                conn.send(("ok", (pose, t0, now_us())))
+                payload = pose if kind == "frame" else (pose, t0, now_us())
+                stats = None
+                if stats_fn is not None and time.monotonic() >= stats_due:
+                    stats_due = time.monotonic() + STATS_EVERY_S
+                    stats = stats_fn()
+                conn.send(("ok", payload, stats))
             elif kind == "topology":
                 topo = getattr(proc, "topology", None)
                 conn.send(("ok", None if topo is None else list(topo())))
@@ -100,6 +109,7 @@ class RemoteProcessor:
         self._proc: Any = None
         self._conn: Connection | None = None
         self._topology: list[SubjectTopology] | None = None
+        self._subject_stats: dict[str, dict[str, float]] = {}
         self.restarts = 0
         #: asyncio side: the loop reading the pipe (None = not reading), the answers awaited in
         #: order, and a restart running in a thread
@@ -136,10 +146,11 @@ class RemoteProcessor:
             assert conn is not None
             try:
                 conn.send(msg)
-                status, payload = conn.recv()
+                status, payload, *extra = conn.recv()
             except (EOFError, OSError, BrokenPipeError) as exc:
                 self._conn = None
                 raise ProcessorFailed(f"processing child died: {exc}") from exc
+            self._take_stats(extra)
         if status != "ok":
             raise ProcessorFailed(str(payload))
         return payload
@@ -147,6 +158,15 @@ class RemoteProcessor:
     def process(self, frame: MarkerFrame) -> PoseFrame:
         pose: PoseFrame = self._call("frame", frame)
         return pose
+
+    def subject_stats(self) -> dict[str, dict[str, float]]:
+        """The child processor's ``subject_stats()`` as last sent (``STATS_EVERY_S``); empty
+        before the first frame."""
+        return self._subject_stats
+
+    def _take_stats(self, extra: list[Any]) -> None:
+        if extra and isinstance(extra[0], dict):
+            self._subject_stats = extra[0]
 
     def topology(self) -> list[SubjectTopology]:
         if self._topology is None:
@@ -210,10 +230,11 @@ class RemoteProcessor:
         if conn is None:
             return
         try:
-            status, payload = conn.recv()
+            status, payload, *extra = conn.recv()
         except (EOFError, OSError) as exc:
             self._lost(exc)
             return
+        self._take_stats(extra)
         if not self._waiting:
             return
         fut = self._waiting.popleft()

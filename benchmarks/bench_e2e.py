@@ -500,6 +500,12 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
         "emitted": n_frames, "received_by_daemon": int(sent_in), "published": int(published),
         "process_drops": int(d('vststream_dropped_total{stage="process"}')),
         "stale_drops": int(d("vststream_stale_dropped_total")),
+        # the labeler's events in the window (boots, gap boots, re-initialisations...): what a
+        # slow frame of the solve stage was doing
+        "labeler_events": {
+            k.split('event="', 1)[1].split('"', 1)[0]: int(d(k))
+            for k in m1 if k.startswith("vststream_subject_events_total{") and d(k)
+        },
         "worst_client_frames": worst,
         "worst_client_pct_of_emitted": round(100.0 * worst / n_frames, 3) if n_frames else 0.0,
         "ws_client_drops": int(d("vststream_ws_client_dropped_total")),

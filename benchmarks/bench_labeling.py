@@ -4,6 +4,7 @@
     python benchmarks/bench_labeling.py --preset stress-occlusion --frames 4000
     python benchmarks/bench_labeling.py --all --frames 3000  # target and every stress preset
     python benchmarks/bench_labeling.py --preset stress-kicks --rate 100 --frames 2000 --labeler-rate 240
+    python benchmarks/bench_labeling.py --model ../shared/data/vst/cadop-pyCGM/RoboSM.vsk --frames 3000   # a real model
 
 Prints, per subject: correct / wrong / missed % of visible markers, false labels, loss events
 (a segment with visible markers none labeled correctly for >= 0.1 s), recovered, unrecovered,
@@ -35,8 +36,13 @@ from vststream.template import load_demo
 
 
 def run(name: str, frames: int, seed: int, settle_s: float, rate_hz: float | None = None,
-        labeler_rate: str | None = None) -> dict[str, object]:
-    skel = compile_model(load_demo())
+        labeler_rate: str | None = None, model: str | None = None) -> dict[str, object]:
+    if model:
+        from vststream.sim.models import load_model
+
+        skel = load_model(model)[0][1]
+    else:
+        skel = compile_model(load_demo())
     cfg = preset(name, frames=frames, seed=seed)
     if rate_hz is not None:
         cfg = cfg.replace(rate_hz=rate_hz)
@@ -114,12 +120,14 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--settle", type=float, default=0.5, help="seconds left out of the pose errors (boot)")
     ap.add_argument("--rate", type=float, default=None, help="capture rate of the simulation (Hz; default the preset's)")
+    ap.add_argument("--model", default=None, metavar="PATH",
+                    help="a .vst/.vsk to simulate and label instead of the demo model")
     ap.add_argument("--labeler-rate", default=None,
                     help="the labeler's rate: Hz, or 'follow' (measured from the frames, as the daemon does)")
     args = ap.parse_args()
     names = ["target", "stress-occlusion", "stress-kicks", "stress-two"] if args.all else [args.preset]
     for name in names:
-        report(run(name, args.frames, args.seed, args.settle, args.rate, args.labeler_rate))
+        report(run(name, args.frames, args.seed, args.settle, args.rate, args.labeler_rate, args.model))
     return 0
 
 

@@ -86,3 +86,45 @@ def test_robostatic_is_fitted_about_once_a_frame() -> None:
     assert calls / n < 1.3, f"{calls / n:.2f} fits a frame"
     assert proc.stats["swap_audits"] - audits0 <= 12
     assert proc.stats["swaps_fixed"] == 0
+
+
+def _pelvis_hidden_error_mm(root_velocity: bool, seed: int) -> float:
+    """RoboSM walking (no ghosts, no other occlusion); its pelvis and left thigh markers hidden
+    for 0.3 s from 1 s on: the largest distance (mm) of the published pelvis from the true one
+    from then until 1 s after."""
+    import numpy as np
+
+    from vststream.frames import MarkerFrame
+    from vststream.labeling.labeler import LabelerConfig
+    from vststream.labeling.processor import FrameProcessor
+    from vststream.sim import Simulator, preset
+    from vststream.sim.models import load_model
+
+    name, skel = load_model(str(shared_data("vst/cadop-pyCGM/RoboSM.vsk")))[0]
+    a, b = 240, 312
+    cfg = preset("target", frames=b + 240, seed=seed).replace(occlusion=0.0, ghosts=0, ghosts_near=0)
+    sim = Simulator(skel, cfg)
+    proc = FrameProcessor([(name, skel)], rate_hz=240.0, config=LabelerConfig(root_velocity=root_velocity))
+    hide = np.isin(skel.marker_segment, [skel.segment_names.index(s) for s in ("Pelvis", "LeftFemur")])
+    worst = 0.0
+    for i in range(b + 240):
+        f = sim.frame(i)
+        mf = f.to_marker_frame()
+        pts = np.asarray(mf.points)
+        if a <= i < b:
+            pts = pts[~((f.point_marker >= 0) & hide[np.maximum(f.point_marker, 0)])]
+        pf = proc.process(MarkerFrame.create(pts, frame=i, t_capture_us=mf.t_capture_us))
+        if i >= a:
+            worst = max(worst, float(np.linalg.norm(pf.subjects[0].seg2world_t[0] - f.subjects[0].seg2world_t[0])))
+    return worst
+
+
+@pytest.mark.timeout(120)
+def test_a_hidden_pelvis_is_carried_along_by_the_legs() -> None:
+    """RoboSM's pelvis is placed only by the legs while its own markers are hidden (its thorax
+    and head are Free-jointed). Held still, with one thigh hidden too, the fit bent the hips and
+    knees rather than carry it: 60-90 mm behind in seeds 1-4 with ``root_velocity`` off, 20-30 mm
+    with it (``LabelerConfig.root_velocity``)."""
+    for seed in (1, 2):
+        assert _pelvis_hidden_error_mm(True, seed) <= 40.0, seed
+    assert _pelvis_hidden_error_mm(False, 1) > 40.0  # what the rule is for (a change of the sim shows)

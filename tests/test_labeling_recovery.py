@@ -130,9 +130,12 @@ def real_robo() -> Skeleton:
 
 
 #: The gap handling of 2026-12-24 and before: poses held after a gap of more than 8 frames, no warm
-#: boot. The streams of the rule tests below reached their wrong states through it; the gap
-#: handling of today no longer gets there (``bench_recovery.py``: no re-initialisation in 40 seeds).
-OLD_GAPS = LabelerConfig(max_gap_s=8 / RATE_HZ, gap_boot=False)
+#: boot, and an unseen pelvis held still (``root_velocity``). The streams of the rule tests below
+#: reached their wrong states through it; the gap handling of today no longer gets there
+#: (``bench_recovery.py``: no re-initialisation in 40 seeds). With only ``root_velocity`` on, seed
+#: 0's stream ends in another wrong state, which no rule undoes: RASI, LPSI and RPSI wrong on its
+#: last 180 frames.
+OLD_GAPS = LabelerConfig(max_gap_s=8 / RATE_HZ, gap_boot=False, root_velocity=False)
 
 
 def _dropped_stream(skel: Skeleton, *, seed: int, until: int, scored_from: int,

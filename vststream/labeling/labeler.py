@@ -61,7 +61,7 @@ import numpy.typing as npt
 
 from vststream.kinematics.tree import JointType, Skeleton
 from vststream.labeling.assign import CHI2_3_999, assign
-from vststream.labeling.boot import BootConfig, SolverLike, boot, free_root, warm_boot
+from vststream.labeling.boot import BootConfig, SolverLike, boot, free_root, free_roots, warm_boot
 from vststream.labeling.chains import (
     ChainConfig,
     group_parents,
@@ -191,6 +191,14 @@ class LabelerConfig:
     #: thorax, so once it and the legs are lost they are never found again about where the fit
     #: holds them, however well the thorax and arms track. The boot finds the whole subject again.
     root_lost_reinit_s: float = 1.0
+    #: A Free root (the pelvis) with none of its own markers labeled keeps the velocity of its
+    #: translation as the fit moves it, rather than none (what an unseen segment gets). A PiG
+    #: pelvis under a Free-jointed thorax is then placed only by the legs through the hips, and the
+    #: fit, warm started from a pelvis held still, bent the hips and knees to reach the leg markers
+    #: rather than carry the pelvis along: RoboSM walking under the target preset, its four pelvis
+    #: markers hidden for 0.27 s, fell 150 mm behind and turned its head labels round (seed 1: 2.3 %
+    #: of markers wrong, 0.003 % with this). Its rotation stays held.
+    root_velocity: bool = True
     #: ... and one with fewer than stuck_fraction of its markers labeled while at least
     #: max(stuck_free_min, stuck_free_ratio × its unlabeled markers) valid points are claimed by
     #: nobody, for stuck_reinit_s: its markers are there to see, and it does not find them.
@@ -349,6 +357,8 @@ class _Track:
     chain_next: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (G,) next chain search
     chain_fail: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (G,) searches in vain
     q_zero: FloatArray = field(default_factory=lambda: np.zeros(0))  # (D,) the reference joint state
+    #: (3 R,) the translation DOFs of its Free roots (``LabelerConfig.root_velocity``)
+    root_trans_dofs: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     #: this subject's share of the labeler's counters named in ``SUBJECT_EVENTS``
     events: dict[str, int] = field(default_factory=lambda: dict.fromkeys(SUBJECT_EVENTS, 0))
     no_skip: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (M,) all False (nb_observed)
@@ -558,6 +568,8 @@ class Labeler:
             has_markers=seg_mask.any(axis=1),
             groups=groups,
             root_markers=_root_placing_markers(skel),
+            root_trans_dofs=np.array([int(skel.dof_start[r]) + k for r in free_roots(skel) for k in (3, 4, 5)],
+                                     dtype=np.int64),
             group_parent=group_parents(skel, groups),
             chain_next=np.zeros(len(groups), dtype=np.int64),
             chain_fail=np.zeros(len(groups), dtype=np.int64),
@@ -1357,6 +1369,8 @@ class Labeler:
                 t.predictor.reset(q, x)
                 t.jumped = False
             else:
+                if self.config.root_velocity and t.root_trans_dofs.size:
+                    frozen_dofs[t.root_trans_dofs] = False  # moved by the fit: see root_velocity
                 t.predictor.update(q, x, gap=gap, frozen_dofs=frozen_dofs, frozen_markers=frozen_markers)
             t.fit = fit
 

@@ -334,3 +334,7 @@ def test_subject_stats_count_each_subject_on_its_own() -> None:
     assert set(SUBJECT_EVENTS) | {"tracking", "quality"} == set(st["A"]) == set(st["B"])
     for key in SUBJECT_EVENTS:
         assert st["A"][key] + st["B"][key] == proc.stats[key], key
+    # a new model for A (calibration): it boots again, its counts go on from where they were
+    proc.replace_subject("A", demo)
+    after = proc.subject_stats()["A"]
+    assert after["boots"] == 1 and after["gap_boots"] == 1 and after["tracking"] == 0

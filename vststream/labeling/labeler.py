@@ -610,6 +610,7 @@ class Labeler:
         for i, t in enumerate(self.tracks):
             if t.name == name:
                 self.tracks[i] = self._make_track(name, skel)
+                self.tracks[i].events = t.events  # counted since start, as the metrics are
                 return
         raise KeyError(f"no subject named {name!r}")
 

@@ -63,19 +63,21 @@ def metric(body: str, name: str) -> float:
 
 
 def subject_tracked(port: int, subject: str = "Demo", timeout_s: float = 60.0) -> str:
-    """``/metrics`` once it says ``subject`` is tracked (asserted within ``timeout_s``), checked for
-    the labeler's per-subject figures: booted at least once, quality of a tracked subject."""
+    """``/metrics`` once it says ``subject`` is tracked with a quality over 0.5 (asserted within
+    ``timeout_s``; a frame's quality may dip below that at any time, after a boot or in a burst of
+    occlusion), checked for the labeler's per-subject figures: booted at least once."""
     deadline = time.monotonic() + timeout_s
     while True:
         status, body = http_get(port, "/metrics")
         assert status == 200
-        if metric(body, f'vststream_subject_tracking{{subject="{subject}"}}') == 1:
+        quality = metric(body, f'vststream_subject_quality{{subject="{subject}"}}')
+        assert 0.0 <= quality <= 1.0
+        if metric(body, f'vststream_subject_tracking{{subject="{subject}"}}') == 1 and quality > 0.5:
             break
         assert time.monotonic() < deadline, body[-3000:]
-        time.sleep(0.5)
+        time.sleep(0.2)
     assert metric(body, f'vststream_subject_events_total{{event="boots",subject="{subject}"}}') >= 1
     assert metric(body, f'vststream_subject_events_total{{event="boot_attempts",subject="{subject}"}}') >= 1
-    assert 0.5 < metric(body, f'vststream_subject_quality{{subject="{subject}"}}') <= 1.0
     return body
 
 

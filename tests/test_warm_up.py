@@ -67,3 +67,18 @@ def test_no_kernel_is_loaded_while_the_first_frames_stream() -> None:
     assert {"vststream.solving.kernels.nb_fit", "vststream.labeling.assign._assign_dense",
             "vststream.labeling.kernels.nb_search_lost_segments", "vststream.labeling.kernels.nb_update_state"} <= set(used)
     assert res["late"] == {}, f"kernels first loaded during the stream (name: frame): {res['late']}"
+
+
+def test_the_warm_up_leaves_no_count_behind() -> None:
+    """The warm-up's own boots and re-initialisations (a neutral pose, then a walk elsewhere) are
+    not the stream's: the daemon's processor starts with every counter at zero, so
+    ``/metrics``' ``vststream_subject_*`` count the stream's (before: the demo's warm-up left 2 boots
+    and a re-initialisation in them on every start)."""
+    from vststream import daemon
+    from vststream.labeling.labeler import SUBJECT_EVENTS
+
+    proc = daemon.default_processor_factory(daemon.load_subjects(["demo"]))
+    stats = proc.subject_stats()  # type: ignore[attr-defined]
+    assert list(stats) == ["Demo"]
+    assert stats["Demo"] == {**dict.fromkeys(SUBJECT_EVENTS, 0), "tracking": 0, "quality": 0.0}
+    assert all(v == 0 for v in proc.stats.values()), proc.stats  # type: ignore[attr-defined]

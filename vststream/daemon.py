@@ -132,6 +132,7 @@ def default_processor_factory(subjects: Sequence[Subject]) -> Processor:
     log.info("labeler and solver ready in %.1f s", time.perf_counter() - t0)
     for s in subjects:  # start the real stream from nothing
         proc.replace_subject(s.name, s.skeleton)  # type: ignore[attr-defined]
+    proc.reset_stats()  # type: ignore[attr-defined]  # /metrics counts the stream's boots, not the warm-up's
     proc.follow_rate()  # type: ignore[attr-defined]  # the stream's rate, measured from its own frames
     return proc
 

@@ -1472,6 +1472,13 @@ class Labeler:
         self.stats[event] += n
         t.events[event] += n
 
+    def reset_stats(self) -> None:
+        """Zero every counter, the labeler's and each subject's (after a warm-up run)."""
+        for key in self.stats:
+            self.stats[key] = 0
+        for t in self.tracks:
+            t.events = dict.fromkeys(SUBJECT_EVENTS, 0)
+
     def subject_stats(self) -> dict[str, dict[str, int]]:
         """Per subject: its ``SUBJECT_EVENTS`` counters since start and ``tracking`` (1 or 0, now)."""
         return {t.name: {**t.events, "tracking": int(t.status == TRACKING)} for t in self.tracks}

@@ -132,6 +132,13 @@ class FrameProcessor:
         out["subjects_tracking"] = sum(1 for t in self._labeler.tracks if t.status == 1)
         return out
 
+    def reset_stats(self) -> None:
+        """Zero ``stats`` and ``subject_stats`` (the daemon does, after its warm-up frames)."""
+        self._labeler.reset_stats()
+        self._errors = 0
+        self._frames = 0
+        self._last_subjects = ()
+
     def subject_stats(self) -> dict[str, dict[str, float]]:
         """Per subject: the labeler's ``SUBJECT_EVENTS`` counters since start, ``tracking`` (1 or
         0) and the ``quality`` of the last frame (0 before any). What the daemon's ``/metrics``

@@ -11,6 +11,7 @@ from vststream.kinematics import JointType, Skeleton, SkeletonBuilder, forward
 from vststream.kinematics.jacobian import (
     ROT_ADD,
     ROT_EXP,
+    canonical_state,
     left_jacobian,
     left_jacobian_inv,
     marker_jacobian,
@@ -167,8 +168,29 @@ def test_retract_composes_rotations_on_the_left() -> None:
         for d0 in (0, 6, 9):  # Free rotation, Ball A, Ball B
             expect = helical_to_matrix(delta[d0 : d0 + 3]) @ helical_to_matrix(q[d0 : d0 + 3])
             np.testing.assert_allclose(helical_to_matrix(qn[d0 : d0 + 3]), expect, atol=1e-12)
-            assert np.linalg.norm(qn[d0 : d0 + 3]) <= np.pi + 1e-12
+            # of the vectors of that rotation (v + 2πk v/|v|), the one nearest to q
+            v = qn[d0 : d0 + 3]
+            th = np.linalg.norm(v)
+            for k in (-1.0, 1.0):
+                assert np.linalg.norm(v - q[d0 : d0 + 3]) <= np.linalg.norm(v * (1 + 2 * np.pi * k / th) - q[d0 : d0 + 3])
         np.testing.assert_allclose(qn[3:6], q[3:6] + delta[3:6])
+
+
+def test_retract_is_continuous_across_half_a_turn() -> None:
+    """A small step across |q_rot| = π is a small change of q, not a jump of almost 2π: the
+    solver's hold towards the warm start is measured in q, and a subject facing backwards
+    (heading near π) was otherwise held as if it had turned round (fits stalled for frames)."""
+    skel = chain(JointType.BALL)
+    q = np.zeros(skel.n_dof)
+    q[0:3] = [0.0, 0.0, np.pi - 0.02]
+    delta = np.zeros(skel.n_dof)
+    delta[0:3] = [0.0, 0.0, 0.05]
+    qn = retract(skel, q, delta)
+    np.testing.assert_allclose(qn[0:3], [0.0, 0.0, np.pi + 0.03], atol=1e-12)
+    canon = canonical_state(skel, qn)
+    np.testing.assert_allclose(canon[0:3], [0.0, 0.0, -(np.pi - 0.03)], atol=1e-12)
+    np.testing.assert_allclose(helical_to_matrix(canon[0:3]), helical_to_matrix(qn[0:3]), atol=1e-12)
+    np.testing.assert_array_equal(canonical_state(skel, q), q)  # norms <= π: unchanged, bit for bit
 
 
 def test_state_jacobian_matches_finite_differences() -> None:

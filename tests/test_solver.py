@@ -7,8 +7,9 @@ import pytest
 
 from tests.skeletons import chain, full_body
 from vststream.geometry.rotations import helical_to_matrix, matrix_to_helical
-from vststream.kinematics import JointType, Skeleton, SkeletonBuilder, forward
+from vststream.kinematics import JointType, Skeleton, SkeletonBuilder, compile, forward
 from vststream.solving import FitResult, Solver
+from vststream.template import load_demo
 
 BODY = full_body()
 
@@ -304,6 +305,30 @@ def test_no_markers_holds_the_warm_start(backend: str) -> None:
     assert np.abs(res.q[6:] - q[6:]).max() < 0.01  # joints are held, relaxing towards their MEAN
     bare = Solver(BODY, max_iterations=5, backend=backend, hold_sd_rad=None)  # type: ignore[arg-type]
     np.testing.assert_allclose(bare.fit(np.full((BODY.n_markers, 3), np.nan), q).q[6:], BODY.mean[6:], atol=1e-6)
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_a_held_root_turns_across_half_a_turn(backend: str) -> None:
+    """The demo model facing backwards (heading π + 0.06), its pelvis, one thigh, one shank and one
+    foot hidden: the root's rotation is undetermined, so the hold pulls it to the warm start
+    (heading π − 0.06). The step across π used to wrap q by almost 2π, the hold saw a half turn,
+    and every step was rejected: 19.5 mm RMS after 2 iterations, q unmoved (a hidden pelvis of a
+    subject walking backwards fell behind its legs)."""
+    skel = compile(load_demo())
+    truth = np.where(np.isfinite(skel.zero_state()), skel.zero_state(), 0.0)
+    truth[0:3] = [0.0, 0.0, -(np.pi - 0.06)]  # the Free root: rotation first
+    q0 = truth.copy()
+    q0[0:3] = [0.0, 0.0, np.pi - 0.06]
+    obs = forward(skel, truth).markers[0].copy()
+    hidden = [skel.marker_index(n) for n in ("LASI", "RASI", "LPSI", "RPSI", "LTHI", "LKNE", "RTIB", "RHEE", "RTOE")]
+    obs[hidden] = np.nan
+    res = Solver(skel, backend=backend).fit(obs, q0, iterations=2)  # type: ignore[arg-type]
+    assert not res.dof_determined[0:3].all()  # the hold is on
+    assert res.rms_mm < 1.0
+    assert np.linalg.norm(res.q[0:3]) <= np.pi  # given canonical
+    # it turned across π (most of the 0.12 rad; the held DOFs leave the joints some of it)
+    turned = helical_to_matrix(q0[0:3]).T @ helical_to_matrix(res.q[0:3])
+    assert 0.06 < np.arccos(np.clip((np.trace(turned) - 1) / 2, -1, 1)) < 0.13 and turned[1, 0] > 0
 
 
 @pytest.mark.parametrize("value", [1e12, np.inf, -np.inf, np.nan])

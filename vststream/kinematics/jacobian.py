@@ -250,8 +250,31 @@ def _quat_mul(a: FloatArray, b: FloatArray) -> FloatArray:
     )
 
 
+def nearest_helical(v: npt.ArrayLike, ref: npt.ArrayLike) -> FloatArray:
+    """The rotation vector of the same rotation as ``v`` nearest to ``ref``: v + 2πk v/|v|, k in
+    {-1, 0, 1}. Exp-map coordinates wrap at |v| = π; a step taken near there would otherwise jump
+    by almost 2π, and anything measured in q (the solver's hold towards the warm start, the joint
+    prior) would see a half-turn where the rotation barely moved."""
+    va = np.asarray(v, dtype=np.float64)
+    ra = np.asarray(ref, dtype=np.float64)
+    th = float(np.sqrt(va @ va))
+    best = va
+    if th > 1e-12:
+        d_best = float(np.sum((va - ra) ** 2))
+        for k in (-1.0, 1.0):
+            c = va * (1.0 + 2.0 * np.pi * k / th)
+            dc = float(np.sum((c - ra) ** 2))
+            if dc < d_best:
+                best, d_best = c, dc
+    return np.array(best, dtype=np.float64)
+
+
 def retract(skel: Skeleton, q: npt.ArrayLike, delta: npt.ArrayLike, layout: TangentLayout | None = None) -> FloatArray:
-    """Apply a tangent step: exp-map blocks q_rot <- log(exp(δ) exp(q_rot)), everything else q + δ."""
+    """Apply a tangent step: exp-map blocks q_rot <- log(exp(δ) exp(q_rot)), everything else q + δ.
+
+    The log is taken on the branch continuous with q (``nearest_helical``): a small step gives a
+    small change of q, also across |q_rot| = π, so |q_rot| may exceed π by up to the step
+    (``canonical_state`` brings it back)."""
     qa = np.array(q, dtype=np.float64).reshape(skel.n_dof)
     da = np.asarray(delta, dtype=np.float64).reshape(skel.n_dof)
     lay = layout if layout is not None else tangent_layout(skel)
@@ -260,7 +283,21 @@ def retract(skel: Skeleton, q: npt.ArrayLike, delta: npt.ArrayLike, layout: Tang
         if lay.rot_mode[s] == ROT_EXP:
             d0 = int(skel.dof_start[s])
             qq = _quat_mul(helical_to_quat(da[d0 : d0 + 3]), helical_to_quat(qa[d0 : d0 + 3]))
-            out[d0 : d0 + 3] = quat_to_helical(qq)
+            out[d0 : d0 + 3] = nearest_helical(quat_to_helical(qq), qa[d0 : d0 + 3])
+    return out
+
+
+def canonical_state(skel: Skeleton, q: npt.ArrayLike, layout: TangentLayout | None = None) -> FloatArray:
+    """q with every exp-map block of norm above π replaced by the same rotation's vector of norm
+    at most π (the others unchanged, bit for bit)."""
+    out = np.array(q, dtype=np.float64).reshape(skel.n_dof)
+    lay = layout if layout is not None else tangent_layout(skel)
+    for s in range(skel.n_segments):
+        if lay.rot_mode[s] == ROT_EXP:
+            d0 = int(skel.dof_start[s])
+            v = out[d0 : d0 + 3]
+            if float(np.sqrt(v @ v)) > np.pi:
+                out[d0 : d0 + 3] = quat_to_helical(helical_to_quat(v))
     return out
 
 

@@ -17,6 +17,9 @@ Algorithm (both backends):
 - the step is scaled so no entry exceeds ``step_limit``; a step that does not lower the cost is
   rejected (λ × 10) and the state is kept, so the cost never rises; accepted steps lower λ.
 - converged when the largest scaled step entry (radians, or mm / length scale) < tolerance.
+- the exp-map update takes the log on the branch continuous with the current state, so a step
+  across |q_rot| = π moves q by the step, not by almost 2π (the hold and the prior are measured in
+  q); the result is given with norms ≤ π.
 - determinacy, at the warm start: the marginal variance of every free DOF for unit marker noise,
   diag((Σ JᵀJ + ridge)⁻¹) over the used markers, against ``det_var_max``; a segment is occluded when one of its free DOFs is not determined, its
   parent is occluded, or fewer of its own markers than ``min_own`` are seen.
@@ -450,6 +453,24 @@ def nb_retract(dof_start: IntArray, rot_mode: IntArray, q: FloatArray, delta: Fl
         cz = aw * bz + ax * by - ay * bx + az * bw
         cw = aw * bw - ax * bx - ay * by - az * bz
         hx, hy, hz = _quat2hel(cx, cy, cz, cw)
+        # the branch continuous with q (kinematics.jacobian.nearest_helical): no 2π jump at |q| = π
+        th = np.sqrt(hx * hx + hy * hy + hz * hz)
+        if th > 1e-12:
+            qx = q[d0]
+            qy = q[d0 + 1]
+            qz = q[d0 + 2]
+            best = 1.0
+            d_best = (hx - qx) ** 2 + (hy - qy) ** 2 + (hz - qz) ** 2
+            for k in (-1.0, 1.0):
+                f = 1.0 + 2.0 * np.pi * k / th
+                dc = (hx * f - qx) ** 2 + (hy * f - qy) ** 2 + (hz * f - qz) ** 2
+                if dc < d_best:
+                    best = f
+                    d_best = dc
+            if best != 1.0:
+                hx *= best
+                hy *= best
+                hz *= best
         out[d0] = hx
         out[d0 + 1] = hy
         out[d0 + 2] = hz
@@ -733,6 +754,13 @@ def nb_fit(
             lam *= LAMBDA_UP
             if lam > LAMBDA_MAX:
                 break
+    # steps keep the exp-map blocks continuous (nb_retract); the result is given with norms <= π
+    for s in range(n_seg):
+        if rot_mode[s] == 1:
+            d0 = dof_start[s]
+            if q[d0] * q[d0] + q[d0 + 1] * q[d0 + 1] + q[d0 + 2] * q[d0 + 2] > np.pi * np.pi:
+                ax, ay, az, aw = _hel2quat(q[d0], q[d0 + 1], q[d0 + 2])
+                q[d0], q[d0 + 1], q[d0 + 2] = _quat2hel(ax, ay, az, aw)
     own = np.zeros(n_seg, dtype=np.int64)
     ss = 0.0
     for m in range(n_mk):

@@ -15,6 +15,7 @@ from scipy.linalg import solve_triangular
 from vststream.kinematics.forward import Poses, forward
 from vststream.kinematics.jacobian import (
     TangentLayout,
+    canonical_state,
     marker_jacobian,
     retract,
     state_jacobian,
@@ -203,6 +204,7 @@ def fit_reference(skel: Skeleton, lay: TangentLayout, k: Constants, observed: Fl
             lam *= LAMBDA_UP
             if lam > LAMBDA_MAX:
                 break
+    q = canonical_state(skel, q, lay)  # steps keep q continuous (retract); given with norms <= π
     markers = poses.markers[0]
     seg_r, seg_t = poses.seg2world_R[0], poses.seg2world_t[0]
     r = observed - markers

@@ -393,7 +393,9 @@ async def _udp_stream(mode: str, n: int, gap_s: float, lag_of: Callable[[int], i
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
             for i in range(n):
                 if i not in burst or i == burst.start:
-                    await asyncio.sleep(gap_s)
+                    # after a burst, time for the backlog to drain (a loaded machine takes more than
+                    # gap_s: a frame sent meanwhile would be newer than the burst's last one)
+                    await asyncio.sleep(0.05 if burst and i == burst.stop else gap_s)
                 tx.sendto(vstm.encode(pts, frame=i, t_capture_us=now_us() - lag_of(i)), ("127.0.0.1", port))
 
     return await _callback_stream("udp://127.0.0.1:0", send, mode, raw_taps, stale_after_us)

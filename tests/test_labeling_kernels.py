@@ -27,6 +27,7 @@ from vststream.labeling.kernels import (
     nb_observed,
     nb_pairwise_sum,
     nb_pose_markers,
+    nb_prior_dev2,
     nb_reacquired,
     nb_reject_limit,
     nb_rigid_check,
@@ -161,6 +162,21 @@ def test_pairwise_sum_matches_numpy_mean() -> None:
     for n in [*range(1, 300), 513, 1000, 4099, 70001]:
         a = rng.random(n) * rng.uniform(1.0, 1000.0)
         assert nb_pairwise_sum(a, 0, n) / n == np.mean(a)
+
+
+def test_prior_dev2_matches_the_numpy_wrap_and_sum() -> None:
+    """``chains.prior_cost``'s sum was ``np.sum(dev * dev / var)`` with dev = np.angle(np.exp(1j·x)):
+    the kernel gives it bit for bit, turns past ±π and many turns included."""
+    rng = np.random.default_rng(12)
+    for n in [1, 2, 3, 7, 8, 9, 15, 16, 17, 40, 129, 300]:
+        for scale in (0.5, 3.0, 40.0):
+            q = rng.normal(0.0, scale, n + 5)
+            idx = rng.permutation(n + 5)[:n].astype(np.int64)
+            mean = rng.normal(0.0, 1.0, n)
+            var = rng.uniform(0.01, 2.0, n)
+            dev = np.angle(np.exp(1j * (q[idx] - mean)))
+            assert nb_prior_dev2(q, idx, mean, var) == float(np.sum(dev * dev / var))
+    assert nb_prior_dev2(np.zeros(3), np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0)) == 0.0
 
 
 def _state(skel: Skeleton, rng: np.random.Generator) -> dict[str, np.ndarray]:

@@ -40,6 +40,7 @@ import numpy as np
 import numpy.typing as npt
 
 from vststream.kinematics.tree import Skeleton
+from vststream.labeling.kernels import nb_prior_dev2
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -141,10 +142,8 @@ def prior_cost(fit: Any, prior: tuple[IntArray, FloatArray, FloatArray], cfg: Ch
     """``prior_mm2`` per squared standard deviation of the joints' distance from their prior mean."""
     if not prior[0].size:
         return 0.0
-    q = np.asarray(fit.q, dtype=np.float64)[prior[0]]
     # an angle's deviation wraps: a forearm turned by 2π is not turned at all
-    dev = np.angle(np.exp(1j * (q - prior[1])))
-    return cfg.prior_mm2 * float(np.sum(dev * dev / prior[2]))
+    return cfg.prior_mm2 * nb_prior_dev2(np.ascontiguousarray(fit.q, dtype=np.float64), *prior)
 
 
 def _hypotheses(

@@ -33,6 +33,7 @@ For ``labeler.py`` (one compiled call instead of 5–20 small numpy calls each):
   ``backend="numpy"`` is the reference), and ``nb_search_lost_segments`` all of ``Labeler._search_lost_segments``
   (``Labeler._search_lost_segments_numpy``).
 - ``nb_pairwise_sum``: numpy's pairwise summation order, so means equal numpy's bit for bit.
+- ``nb_prior_dev2``: the joint-prior deviation sum of ``chains.prior_cost``.
 
 Inputs are float64 / int64 / bool C-contiguous arrays; in-place outputs are arrays the caller owns.
 """
@@ -201,6 +202,20 @@ def nb_pairwise_sum(a: FloatArray, lo: int, n: int) -> float:  # pragma: no cove
             vals[nv - 1] = vals[nv - 1] + vals[nv]
             top -= 1
     return float(vals[0])
+
+
+@njit
+def nb_prior_dev2(q: FloatArray, idx: IntArray, mean: FloatArray, var: FloatArray) -> float:  # pragma: no cover - compiled
+    """Σ dev² / var over the DOFs idx, dev = q[idx] − mean wrapped to (−π, π] (as
+    ``np.angle(np.exp(1j · x))``: atan2(sin x, cos x)), summed in numpy's pairwise order:
+    ``chains.prior_cost``'s sum, bit for bit."""
+    n = idx.shape[0]
+    t = np.empty(n)
+    for i in range(n):
+        x = q[idx[i]] - mean[i]
+        dev = np.arctan2(np.sin(x), np.cos(x))
+        t[i] = dev * dev / var[i]
+    return nb_pairwise_sum(t, 0, n)
 
 
 @njit

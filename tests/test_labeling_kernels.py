@@ -20,6 +20,8 @@ from vststream.labeling.kernels import (
     nb_any,
     nb_bad_residuals,
     nb_chain_groups,
+    nb_claim,
+    nb_count_false,
     nb_finite_rows,
     nb_group_selection,
     nb_lone_labels,
@@ -39,6 +41,7 @@ from vststream.labeling.kernels import (
     nb_same_labels,
     nb_swap_due,
     nb_tight_sigma,
+    nb_unclaimed_rows,
     nb_update_state,
     nb_valid_points,
     pose_markers_numpy,
@@ -538,6 +541,19 @@ def test_mask_kernels_of_the_step_equal_their_numpy_expressions() -> None:
         if it % 5 == 0 and m:
             x[rng.integers(m), rng.integers(3)] = rng.choice(specials)
         assert nb_all_finite(q, x) == bool(np.isfinite(q).all() and np.isfinite(x).all())
+        # claims and counts at the end of the step, the processor's unlabeled points
+        lab_c = np.where(rng.random(m) < 0.6, rng.integers(0, max(n, 1), m), -1).astype(np.int64)
+        watch = rng.permutation(m)[: int(rng.integers(0, 4))].astype(np.int64) if m else np.zeros(0, np.int64)
+        claimed_np = rng.random(max(n, 1)) < 0.2
+        claimed_nb = claimed_np.copy()
+        claimed_np[lab_c[lab_c >= 0]] = True
+        n_lab, seen = nb_claim(lab_c, claimed_nb, watch)
+        np.testing.assert_array_equal(claimed_nb, claimed_np)
+        assert n_lab == int(np.count_nonzero(lab_c >= 0))
+        assert seen == bool((lab_c[watch] >= 0).any())
+        assert nb_count_false(claimed_np) == int(np.count_nonzero(~claimed_np))
+        cl = rng.random(n) < 0.4
+        np.testing.assert_array_equal(nb_unclaimed_rows(pts, cl, fin), pts[~cl & fin])
         # round 1: unlabeled markers seen recently
         lab = np.where(rng.random(m) < 0.5, rng.integers(0, max(n, 1), m), -1).astype(np.int64)
         miss = rng.choice(np.array([0, 1, 5, 9, 10, 11, 10**6]), m).astype(np.int64)

@@ -22,6 +22,8 @@ For ``labeler.py`` (one compiled call instead of 5–20 small numpy calls each):
   the per-frame mask tests and row building of ``Labeler.step``, each in place of one to five
   numpy calls of a few µs on 40 markers; ``nb_all_finite`` the finiteness test of
   ``Labeler._update_state``, ``nb_finite_rows`` that of ``FrameProcessor.process``.
+- ``nb_claim`` / ``nb_count_false``: the claims, counts and root test at the end of ``Labeler.step``;
+  ``nb_unclaimed_rows`` the unlabeled points of ``FrameProcessor.process``.
 - ``nb_pose_markers``: the marker figures of ``FrameProcessor._subject_pose`` (``pose_markers_numpy``).
 - ``nb_tight_sigma`` / ``nb_round2_sigma``: ``Labeler._tight_sigma`` / ``_round2_sigma``.
 - ``nb_group_selection`` / ``nb_lone_labels``: the groups ``Labeler._search_lost_segments`` looks
@@ -799,6 +801,51 @@ def nb_any(b: BoolArray) -> bool:
         if b[k]:
             return True
     return False
+
+
+@njit
+def nb_claim(lab: IntArray, claimed: BoolArray, watch: IntArray) -> tuple[int, bool]:
+    """``claimed[lab[lab >= 0]] = True`` in place; returns the number of labeled markers and
+    whether any marker of ``watch`` (indices) is labeled."""
+    n = 0
+    for m in range(lab.shape[0]):
+        if lab[m] >= 0:
+            claimed[lab[m]] = True
+            n += 1
+    seen = False
+    for k in range(watch.shape[0]):
+        if lab[watch[k]] >= 0:
+            seen = True
+            break
+    return n, seen
+
+
+@njit
+def nb_count_false(b: BoolArray) -> int:
+    """``np.count_nonzero(~b)``."""
+    n = 0
+    for k in range(b.shape[0]):
+        if not b[k]:
+            n += 1
+    return n
+
+
+@njit
+def nb_unclaimed_rows(points: FloatArray, claimed: BoolArray, keep: BoolArray) -> FloatArray:
+    """``points[~claimed & keep]``: (K, 3), a new array."""
+    n = 0
+    for k in range(points.shape[0]):
+        if keep[k] and not claimed[k]:
+            n += 1
+    out = np.empty((n, 3))
+    r = 0
+    for k in range(points.shape[0]):
+        if keep[k] and not claimed[k]:
+            out[r, 0] = points[k, 0]
+            out[r, 1] = points[k, 1]
+            out[r, 2] = points[k, 2]
+            r += 1
+    return out
 
 
 @njit

@@ -77,6 +77,8 @@ from vststream.labeling.kernels import (
     nb_chain_bookkeeping,
     nb_chain_due,
     nb_chain_groups,
+    nb_claim,
+    nb_count_false,
     nb_group_selection,
     nb_lone_labels,
     nb_min_joint_cos,
@@ -119,6 +121,8 @@ MAX_ABS_MM = 1.0e6
 _SEARCH_COS_MIN = float(np.cos(SEARCH_MAX_ANGLE_RAD))
 #: the forced ids of a subject without any (``nb_round2_split`` reads it only when told there are)
 _NO_FORCED = np.zeros(0, dtype=np.int64)
+#: no markers to watch (``nb_claim``)
+_NO_MARKERS = np.zeros(0, dtype=np.int64)
 #: Subject states.
 BOOTING = 0
 TRACKING = 1
@@ -778,8 +782,7 @@ class Labeler:
         if tracked and n:
             taken = claimed2.copy()
             for i in tracked:
-                lab = labels[i]
-                taken[lab[lab >= 0]] = True
+                nb_claim(labels[i], taken, _NO_MARKERS)
             for i in tracked:
                 if self.tracks[i].free_children:
                     self._search_free_children(self.tracks[i], labels[i], fits1[i], points, taken)
@@ -847,19 +850,20 @@ class Labeler:
                 solve_ns += time.perf_counter_ns() - ts
             fits2[i] = fit
         # ---- state update, claims, subject health
+        n_labeled: dict[int, int] = {}
         for i in tracked:
             t = self.tracks[i]
             lab = labels[i]
             fit = fits2[i]
-            lm = lab >= 0
-            claimed[lab[lm]] = True
+            n_lab, root_seen = nb_claim(lab, claimed, t.root_markers)
+            n_labeled[i] = n_lab
             self._update_state(t, lab, fit, gap)
-            frac = np.count_nonzero(lm) / lm.size if lm.size else 0.0
+            frac = n_lab / lab.size if lab.size else 0.0
             if frac < cfg.reinit_fraction:
                 t.bad_frames += 1
             else:
                 t.bad_frames = 0
-            if t.root_markers.size and not lm[t.root_markers].any():
+            if t.root_markers.size and not root_seen:
                 t.root_lost_frames += 1
             else:
                 t.root_lost_frames = 0
@@ -868,12 +872,12 @@ class Labeler:
                 self._reinit(t, "root_reinits" if root_lost else None)
         # a subject that leaves many visible points unclaimed while most of its markers are unlabeled
         # is stuck in a partial labeling no search gets out of: it boots again
-        n_free = int(np.count_nonzero(~claimed))
+        n_free = nb_count_false(claimed)
         for i in tracked:
             t = self.tracks[i]
             if t.status != TRACKING:
                 continue
-            n_un = int(np.count_nonzero(labels[i] < 0))
+            n_un = labels[i].size - n_labeled[i]
             if (n_un > (1.0 - cfg.stuck_fraction) * labels[i].size
                     and n_free >= max(cfg.stuck_free_min, cfg.stuck_free_ratio * n_un)):
                 t.stuck_frames += 1

@@ -30,7 +30,7 @@ from vststream.frames import NO_ID, MarkerFrame, PoseFrame, SubjectPose
 from vststream.kinematics.forward import forward, seg2parent
 from vststream.kinematics.tree import Skeleton
 from vststream.labeling.boot import SolverLike
-from vststream.labeling.kernels import nb_finite_rows, nb_pose_markers
+from vststream.labeling.kernels import nb_finite_rows, nb_pose_markers, nb_unclaimed_rows
 from vststream.labeling.labeler import Labeler, LabelerConfig, LabelResult
 from vststream.labeling.rate import RateEstimator
 from vststream.solving import Solver
@@ -181,7 +181,7 @@ class FrameProcessor:
             res = self._labeler.step(pts, frame=int(frame.frame), forced=forced)
             subjects = tuple(self._subject_pose(i, res, pts) for i in range(len(self._skeletons)))
             self._last_labels = [r.labels for r in res.subjects]
-            unl = pts[~res.claimed & finite]
+            unl = nb_unclaimed_rows(pts, res.claimed, finite)
             latency["label"] = res.label_ns // 1000
             latency["solve"] = res.solve_ns // 1000
         except Exception:  # the contract: no frame content may stop the stream

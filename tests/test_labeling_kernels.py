@@ -552,6 +552,11 @@ def test_mask_kernels_of_the_step_equal_their_numpy_expressions() -> None:
         assert n_lab == int(np.count_nonzero(lab_c >= 0))
         assert seen == bool((lab_c[watch] >= 0).any())
         assert nb_count_false(claimed_np) == int(np.count_nonzero(~claimed_np))
+        if m:
+            beyond = lab_c.copy()
+            beyond[0] = claimed_nb.size
+            with pytest.raises(IndexError):
+                nb_claim(beyond, claimed_nb, watch)
         cl = rng.random(n) < 0.4
         np.testing.assert_array_equal(nb_unclaimed_rows(pts, cl, fin), pts[~cl & fin])
         # round 1: unlabeled markers seen recently

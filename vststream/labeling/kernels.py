@@ -806,11 +806,15 @@ def nb_any(b: BoolArray) -> bool:
 @njit
 def nb_claim(lab: IntArray, claimed: BoolArray, watch: IntArray) -> tuple[int, bool]:
     """``claimed[lab[lab >= 0]] = True`` in place; returns the number of labeled markers and
-    whether any marker of ``watch`` (indices) is labeled."""
+    whether any marker of ``watch`` (indices) is labeled. A label beyond ``claimed`` raises
+    IndexError, as numpy's indexing would (compiled code does not check bounds by itself)."""
     n = 0
     for m in range(lab.shape[0]):
-        if lab[m] >= 0:
-            claimed[lab[m]] = True
+        p = lab[m]
+        if p >= 0:
+            if p >= claimed.shape[0]:
+                raise IndexError("a label beyond the points")
+            claimed[p] = True
             n += 1
     seen = False
     for k in range(watch.shape[0]):

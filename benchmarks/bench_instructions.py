@@ -95,14 +95,17 @@ def main() -> None:
                sys.executable, str(Path(__file__).resolve()), "--tree", str(tree),
                "--child", str(frames_file), str(a.warmup), str(mark)]
         t0 = time.perf_counter()
-        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        _wait_for(mark, proc, "the warm-up ended")
-        subprocess.run(["callgrind_control", "-i", "on", str(proc.pid)], check=True, capture_output=True)
-        mark.unlink()
-        _wait_for(mark, proc, "the counted frames ended")
-        subprocess.run(["callgrind_control", "-i", "off", str(proc.pid)], check=True, capture_output=True)
-        mark.unlink()
-        _, err = proc.communicate()
+        log = tmp / "valgrind.log"  # a file, not a pipe: a full pipe would stop the child mid-run
+        with log.open("wb") as log_f:
+            proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=log_f)
+            _wait_for(mark, proc, "the warm-up ended")
+            subprocess.run(["callgrind_control", "-i", "on", str(proc.pid)], check=True, capture_output=True)
+            mark.unlink()
+            _wait_for(mark, proc, "the counted frames ended")
+            subprocess.run(["callgrind_control", "-i", "off", str(proc.pid)], check=True, capture_output=True)
+            mark.unlink()
+            proc.wait()
+        err = log.read_bytes()
         m = re.search(rb"Collected\s*:\s*(\d+)", err)
         if proc.returncode != 0 or m is None:
             raise SystemExit(f"valgrind failed ({proc.returncode}): {err.decode(errors='replace')[-2000:]}")

@@ -119,10 +119,9 @@ BoolArray = npt.NDArray[np.bool_]
 MAX_ABS_MM = 1.0e6
 #: the search's angle bound as the kernel takes it
 _SEARCH_COS_MIN = float(np.cos(SEARCH_MAX_ANGLE_RAD))
-#: the forced ids of a subject without any (``nb_round2_split`` reads it only when told there are)
-_NO_FORCED = np.zeros(0, dtype=np.int64)
-#: no markers to watch (``nb_claim``)
-_NO_MARKERS = np.zeros(0, dtype=np.int64)
+#: an empty index array: the forced ids of a subject without any (``nb_round2_split`` reads it only
+#: when told there are), no markers to watch (``nb_claim``)
+_NO_INDICES = np.zeros(0, dtype=np.int64)
 #: Subject states.
 BOOTING = 0
 TRACKING = 1
@@ -751,7 +750,7 @@ class Labeler:
         rows_m = []
         for i in tracked:
             f = forced_l[i]
-            used1[i], redo = nb_round2_split(labels[i], amb1[i], f if f is not None else _NO_FORCED, f is not None,
+            used1[i], redo = nb_round2_split(labels[i], amb1[i], f if f is not None else _NO_INDICES, f is not None,
                                              claimed2)
             rows_s.append(i)
             rows_m.append(redo)
@@ -782,7 +781,7 @@ class Labeler:
         if tracked and n:
             taken = claimed2.copy()
             for i in tracked:
-                nb_claim(labels[i], taken, _NO_MARKERS)
+                nb_claim(labels[i], taken, _NO_INDICES)
             for i in tracked:
                 if self.tracks[i].free_children:
                     self._search_free_children(self.tracks[i], labels[i], fits1[i], points, taken)

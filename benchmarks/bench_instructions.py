@@ -9,8 +9,8 @@ at the same time, one per core), so a change of a few per cent cannot be timed. 
 can: this runs the frame processor under ``valgrind --tool=callgrind --instr-atstart=no``, boots
 it on the first ``--warmup`` frames of the simulator's target walk (uncounted), then counts the
 next ``--frames`` frames only (``callgrind_control -i on`` / ``off`` around them) and prints the
-instructions per frame. The run is nearly deterministic: two runs of the same code here differed by
-0.06 % (1 055 instructions a frame). It takes about a minute here once numba's cache holds the kernels for
+instructions per frame. The run is nearly deterministic: runs of the same kernels here differed by up
+to 0.25 % (4 000 instructions a frame). It takes about a minute here once numba's cache holds the kernels for
 the CPU valgrind presents; the first run of a checkout compiles them under valgrind (about
 12 minutes). ``--tree`` measures another checkout of vststream (its own package, with this
 checkout). Instructions are not time: an expression whose cost is cache misses, allocation or
@@ -74,16 +74,11 @@ def main() -> None:
     for tool in ("valgrind", "callgrind_control"):
         if shutil.which(tool) is None:
             raise SystemExit(f"{tool} not found: install valgrind (apt-get install -y valgrind)")
-    sys.path.insert(0, str(tree))
-    from vststream.kinematics import compile as compile_model
-    from vststream.sim import Simulator, preset
-    from vststream.template import load_demo
+    sys.path.insert(0, str(tree / "benchmarks"))
+    from bench_pipeline import _frames  # the checkout's own frames: the target walk of bench_pipeline
 
-    skel = compile_model(load_demo())
-    n = a.warmup + a.frames
-    sim = Simulator(skel, preset("target", frames=n, seed=a.seed, rate_hz=240.0))
-    name = sim.frame(0).subject_names[0]
-    frames = [sim.frame(i).to_marker_frame() for i in range(n)]
+    skel, names, frames = _frames(1, a.warmup + a.frames, a.seed, 240.0)
+    name = names[0]
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
         frames_file = tmp / "frames.pkl"

@@ -296,13 +296,20 @@ def _group_tables(skel: Skeleton) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def test_group_selection_numba_equals_numpy(skel: Skeleton) -> None:
-    """``nb_group_selection`` against the (G, M) mask code it replaced in ``_search_lost_segments``."""
+    """``nb_group_selection`` against the (G, M) mask code it replaced in ``_search_lost_segments``,
+    with the audit of a group whose segment the fit left undetermined (its parent determined) on
+    every frame."""
+    from vststream.labeling.reacquire import rigid_groups
+
     gmask, starts, members = _group_tables(skel)
+    gseg = np.array([s for s, _ in rigid_groups(skel)], dtype=np.int64)
+    seg_of_dof = np.repeat(np.arange(skel.n_segments), skel.dof_count)
     rng = np.random.default_rng(17)
-    picked = mirrors = 0
+    picked = mirrors = unsure_only = parent_unsure = 0
     for fi in range(120):
         st = _state(skel, rng)
         miss, lab = st["miss"], st["lab"]
+        determined = rng.random(skel.n_dof) < 0.9
         eager = fi % 7 == 0
         gmin = np.where(gmask, miss[None, :], 10**9).min(axis=1)
         n_lab = (gmask & (lab >= 0)[None, :]).sum(axis=1)
@@ -310,16 +317,25 @@ def test_group_selection_numba_equals_numpy(skel: Skeleton) -> None:
         ar = fi + np.arange(gmask.shape[0])
         lost = (gmin >= 3) & ((gmin < 24) | (ar % 3 == 0))
         due = (ar % 12 == 0) | eager
-        audit = (n_lab > 0) & (n_lab < size) & (size >= 2) & due
+        seg_unsure = np.bincount(seg_of_dof[~determined], minlength=skel.n_segments) > 0
+        par = skel.parent[gseg]
+        parent_sure = (par < 0) | ~seg_unsure[np.maximum(par, 0)]
+        partly = (n_lab > 0) & (n_lab < size) & (size >= 2)
+        add_only = partly & ~due & seg_unsure[gseg] & parent_sure
+        audit = partly & due | add_only
         mirror = due & (n_lab >= 3) & ~lost
-        l2, a2, m2, n2 = nb_group_selection(starts, members, miss, lab, fi, 3, 24, 3, 12, eager)
+        l2, a2, o2, m2, n2 = nb_group_selection(starts, members, gseg, skel.parent, skel.dof_start, skel.dof_count,
+                                                determined, miss, lab, fi, 3, 24, 3, 12, eager)
         np.testing.assert_array_equal(l2, lost)
         np.testing.assert_array_equal(a2, audit)
+        np.testing.assert_array_equal(o2, add_only)
         np.testing.assert_array_equal(m2, mirror)
         np.testing.assert_array_equal(n2, n_lab)
         picked += int((lost | audit).sum())
         mirrors += int(mirror.sum())
-    assert picked > 0 and mirrors > 0
+        unsure_only += int(add_only.sum())
+        parent_unsure += int((partly & ~due & seg_unsure[gseg] & ~parent_sure).sum())
+    assert picked > 0 and mirrors > 0 and unsure_only > 0 and parent_unsure > 0
 
 
 def test_lone_labels_numba_equals_numpy(skel: Skeleton) -> None:

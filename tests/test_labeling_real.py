@@ -128,3 +128,42 @@ def test_a_hidden_pelvis_is_carried_along_by_the_legs() -> None:
     for seed in (1, 2):
         assert _pelvis_hidden_error_mm(True, seed) <= 40.0, seed
     assert _pelvis_hidden_error_mm(False, 1) > 40.0  # what the rule is for (a change of the sim shows)
+
+
+@pytest.mark.timeout(120)
+def test_a_shank_seen_again_by_one_marker_finds_its_other_markers() -> None:
+    """Sample_SM walking (seed 2): the left foot and shank markers are hidden, then the foot's and
+    LANK come back while LTIB stays hidden (frames 2075-2092), then LTIB comes back. Its Ball knee
+    is then posed by LTIB alone: its turn about the knee-LTIB line is undetermined, so LANK's
+    prediction is 40-60 mm off and no gate takes it, and the foot's joint centre is off too. The
+    tibia group was searched about the knee every 12th frame only: LANK and the foot stayed
+    unlabeled for 20 frames (to 2114). A partly labeled group whose segment the fit leaves
+    undetermined (its parent determined) is now searched every frame (``kernels.nb_group_selection``):
+    LANK is labeled from 2095 and the foot, found about the ankle once the tibia is posed, a few
+    frames later."""
+    import numpy as np
+
+    from vststream.labeling.processor import FrameProcessor
+    from vststream.sim import Simulator, preset
+    from vststream.sim.models import load_model
+
+    name, skel = load_model(str(shared_data("vst/cadop-pyCGM/Sample_SM.vsk")))[0]
+    sim = Simulator(skel, preset("target", frames=2113, seed=2))
+    proc = FrameProcessor([(name, skel)], rate_hz=240.0)
+    tib, ank, hee, toe = (skel.marker_names.index(m) for m in ("LTIB", "LANK", "LHEE", "LTOE"))
+    tib_seen = []
+    wrong = []
+    for i in range(1900, 2113):  # from a boot 0.8 s before
+        f = sim.frame(i)
+        proc.process(f.to_marker_frame())
+        truth = np.full(skel.n_markers, -1)
+        sel = (f.point_subject == 0) & (f.point_marker >= 0)
+        truth[f.point_marker[sel]] = np.flatnonzero(sel)
+        if 2063 <= i < 2092:
+            tib_seen.append(truth[tib] >= 0)
+        # LANK by the tibia's audit; the foot, long lost, is searched every ``long_lost_every`` frames
+        for m in (tib, ank) if 2096 <= i < 2100 else (tib, ank, hee, toe) if i >= 2100 else ():
+            if truth[m] >= 0 and proc.last_labels[0][m] != truth[m]:
+                wrong.append((i, skel.marker_names[m]))
+    assert not any(tib_seen)  # the episode is there (a change of the simulator shows)
+    assert wrong == []

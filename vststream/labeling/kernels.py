@@ -431,21 +431,38 @@ def nb_round2_sigma(
 
 
 @njit
-def nb_group_selection(
-    group_start: IntArray, group_members: IntArray, miss: IntArray, lab: IntArray, frame_index: int,
-    reacq_after_frames: int, long_lost_frames: int, long_lost_every: int, audit_frames: int, eager: bool,
-) -> tuple[BoolArray, BoolArray, BoolArray, IntArray]:  # pragma: no cover - compiled
-    """The groups ``Labeler._search_lost_segments`` looks at this frame: (lost, audit, check_mirror,
-    n_lab), each (G,).
+def _dofs_determined(s: int, dof_start: IntArray, dof_count: IntArray,
+                     determined: BoolArray) -> bool:  # pragma: no cover - compiled
+    """Whether every DOF of segment s is determined (determined: the fit's ``dof_determined``)."""
+    for k in range(dof_start[s], dof_start[s] + dof_count[s]):  # noqa: SIM110 - numba compiles the explicit loop
+        if not determined[k]:
+            return False
+    return True
 
-    Group g's markers are group_members[group_start[g] : group_start[g + 1]]. Lost: all unseen
-    for reacq_after_frames (if unseen for long_lost_frames or more, only on every long_lost_every-th
-    frame, staggered); audited: partly labeled, size >= 2, every audit_frames-th frame (staggered);
-    mirror-checked: three or more labeled, not lost, on the audit frames. ``eager`` (right after a
-    boot): every frame is an audit frame."""
+
+@njit
+def nb_group_selection(
+    group_start: IntArray, group_members: IntArray, group_seg: IntArray, parent: IntArray, dof_start: IntArray,
+    dof_count: IntArray, determined: BoolArray, miss: IntArray, lab: IntArray, frame_index: int,
+    reacq_after_frames: int, long_lost_frames: int, long_lost_every: int, audit_frames: int, eager: bool,
+) -> tuple[BoolArray, BoolArray, BoolArray, BoolArray, IntArray]:  # pragma: no cover - compiled
+    """The groups ``Labeler._search_lost_segments`` looks at this frame: (lost, audit, add_only,
+    check_mirror, n_lab), each (G,).
+
+    Group g's markers are group_members[group_start[g] : group_start[g + 1]], on segment
+    group_seg[g] (parent: the skeleton's). Lost: all unseen for reacq_after_frames (if unseen for
+    long_lost_frames or more, only on every long_lost_every-th frame, staggered); audited: partly
+    labeled, size >= 2, every audit_frames-th frame (staggered), and on the frames between while the
+    fit leaves a DOF of its segment undetermined and none of its parent's (determined (D,), the
+    fit's ``dof_determined``: the labels it has do not fix the segment's pose, so the predictions of
+    its other markers cannot be trusted, and only the search about the joint centre, which the
+    parent places, finds them); add_only: audited on such a frame between, where the search may add
+    markers to the group's labels but not move them; mirror-checked: three or more labeled, not
+    lost, on the audit frames. ``eager`` (right after a boot): every frame is an audit frame."""
     ng = group_start.shape[0] - 1
     lost = np.zeros(ng, dtype=np.bool_)
     audit = np.zeros(ng, dtype=np.bool_)
+    add_only = np.zeros(ng, dtype=np.bool_)
     mirror = np.zeros(ng, dtype=np.bool_)
     n_lab = np.zeros(ng, dtype=np.int64)
     every = max(long_lost_every, 1)
@@ -464,9 +481,18 @@ def nb_group_selection(
         due = eager or (frame_index + g) % aud == 0
         lo = gmin >= reacq_after_frames and (gmin < long_lost_frames or (frame_index + g) % every == 0)
         lost[g] = lo
-        audit[g] = nl > 0 and nl < size and size >= 2 and due
+        if nl > 0 and nl < size and size >= 2:
+            s = group_seg[g]
+            p = parent[s]
+            if due:
+                audit[g] = True
+            elif not _dofs_determined(s, dof_start, dof_count, determined) and (
+                p < 0 or _dofs_determined(p, dof_start, dof_count, determined)
+            ):
+                audit[g] = True
+                add_only[g] = True
         mirror[g] = due and nl >= 3 and not lo
-    return lost, audit, mirror, n_lab
+    return lost, audit, add_only, mirror, n_lab
 
 
 @njit
@@ -1315,8 +1341,9 @@ def _joint_centre(s: int, parent: IntArray, pre_t: FloatArray, seg_R: FloatArray
 @njit
 def nb_search_lost_segments(
     group_start: IntArray, group_members: IntArray, group_seg: IntArray, parent: IntArray, pre_t: FloatArray,
-    marker_segment: IntArray, seg_R: FloatArray, seg_t: FloatArray, model: FloatArray, points: FloatArray,
-    lab: IntArray, taken: BoolArray, miss: IntArray, pose_doubt: BoolArray,
+    marker_segment: IntArray, seg_R: FloatArray, seg_t: FloatArray, model: FloatArray, dof_start: IntArray,
+    dof_count: IntArray, determined: BoolArray, points: FloatArray, lab: IntArray, taken: BoolArray, miss: IntArray,
+    pose_doubt: BoolArray,
     frame_index: int, reacq_after_frames: int, long_lost_frames: int, long_lost_every: int, audit_frames: int,
     eager: bool, tol_mm: float, cos_min: float, single_max_mm: float, max_candidates: int, max_combinations: int,
     distinct_ratio: float, chiral_min: float, swap_partner: IntArray, order_tie: BoolArray,
@@ -1325,14 +1352,15 @@ def nb_search_lost_segments(
     reference): the groups of ``nb_group_selection``, the mirror test of the checked ones, then
     for every lost, audited or mirrored group in order a ``nb_search_segment_ordered`` about its joint
     centre among the points not taken (its own and other groups' lone labels competing), its
-    labels replaced when the search explains more. lab, taken, miss and pose_doubt are updated
-    in place. swap_partner (M,): each marker's swap partner (−1 none); a group found with a swap
-    pair's order in doubt (``nb_search_segment_ordered``) has both markers set in order_tie (M,).
+    labels replaced when the search explains more. determined (D,): the fit's ``dof_determined``
+    (``nb_group_selection``). lab, taken, miss and pose_doubt are updated in place. swap_partner
+    (M,): each marker's swap partner (−1 none); a group found with a swap pair's order in doubt
+    (``nb_search_segment_ordered``) has both markers set in order_tie (M,).
     Returns the counts (audit relabels, lone labels taken, groups found, orders in doubt)."""
     counts = np.zeros(4, dtype=np.int64)
-    lost, audit, mirror, n_lab = nb_group_selection(group_start, group_members, miss, lab, frame_index,
-                                                    reacq_after_frames, long_lost_frames, long_lost_every,
-                                                    audit_frames, eager)
+    lost, audit, add_only, mirror, n_lab = nb_group_selection(
+        group_start, group_members, group_seg, parent, dof_start, dof_count, determined, miss, lab, frame_index,
+        reacq_after_frames, long_lost_frames, long_lost_every, audit_frames, eager)
     ng = group_start.shape[0] - 1
     any_sel = False
     for g in range(ng):
@@ -1402,8 +1430,16 @@ def nb_search_lost_segments(
         if flip[g]:
             if n_found < n_lab[g]:
                 continue  # a mirrored labeling is replaced by a proper one with as many markers
-        elif not lost[g] and n_found <= n_lab[g]:
-            continue  # an audit keeps the current labels unless the search explains more markers
+        elif not lost[g]:
+            if n_found <= n_lab[g]:
+                continue  # an audit keeps the current labels unless the search explains more markers
+            if add_only[g]:
+                moved = False
+                for j in range(size):
+                    if had[j] >= 0 and found[j] != had[j]:
+                        moved = True
+                if moved:
+                    continue  # an audit between the audit frames only adds markers to the labels it has
         robbed = np.zeros(lone.shape[0], dtype=np.bool_)
         n_robbed = 0
         for i in range(lone.shape[0]):

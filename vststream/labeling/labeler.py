@@ -20,9 +20,12 @@ by at most one subject):
    Between round 2 and fit 2: every rigid group (a segment plus its Dummy-attached children)
    whose markers have all been unseen for ``reacq_after_frames`` is searched about its joint
    centre (``reacquire.search_segment``), partly labeled groups are audited the same way every
-   ``audit_frames`` (staggered), and labels that break their rigid body's distances are dropped
-   (``_rigid_consistency``: catches swaps). A fully labeled group that is a mirror image of its
-   model (distances right, handedness wrong: two wrist markers swapped) is audited too. The search
+   ``audit_frames`` (staggered), and on every frame while their labels leave the segment's pose
+   undetermined under a parent that is not (a Ball knee with only LTIB labeled: LANK's prediction is then off by centimetres,
+   only the search about the knee finds it; those audits add labels, never move them), and labels
+   that break their rigid body's distances are dropped (``_rigid_consistency``: catches swaps). A
+   fully labeled group that is a mirror image of its model (distances right, handedness wrong: two
+   wrist markers swapped) is audited too. The search
    may take a point held by the *lone* label of another group (nothing rigid confirms it: a heel
    booted on the ankle's point fits its chain to ~1 mm and would otherwise hold the point forever)
    when it labels the whole group or three of its markers rigidly; the robbed segment is then
@@ -1028,7 +1031,8 @@ class Labeler:
         counts = nb_search_lost_segments(
             t.group_start, t.group_members, t.group_seg, skel.parent, skel.pre_t, skel.marker_segment,
             np.ascontiguousarray(fit.seg2world_R, dtype=np.float64), np.ascontiguousarray(fit.seg2world_t, dtype=np.float64),
-            np.ascontiguousarray(fit.model_markers, dtype=np.float64), points, lab, taken, t.miss, t.pose_doubt,
+            np.ascontiguousarray(fit.model_markers, dtype=np.float64), skel.dof_start, skel.dof_count,
+            np.ascontiguousarray(fit.dof_determined, dtype=np.bool_), points, lab, taken, t.miss, t.pose_doubt,
             self._frame_index, cfg.reacq_after_frames, cfg.long_lost_frames, cfg.long_lost_every, cfg.audit_frames,
             self._frame_index < t.eager_until, cfg.rigid_tol_mm, _SEARCH_COS_MIN, cfg.single_search_mm,
             MAX_CANDIDATES, MAX_COMBINATIONS, DISTINCT_RATIO, CHIRAL_MIN, t.swap_partner, t.order_tie)
@@ -1059,10 +1063,13 @@ class Labeler:
         # staggered: its return is found a few ms later, at a fraction of the cost of a search every
         # frame); audited ones (partly labeled); and mirror-checked ones: three or more labels with
         # every distance right can still be a mirror image of the group (two wrist markers swapped).
-        # Right after a boot the audits run every frame.
-        lost, audit, check_mirror, n_lab = nb_group_selection(
-            t.group_start, t.group_members, t.miss, lab, self._frame_index, cfg.reacq_after_frames,
-            cfg.long_lost_frames, cfg.long_lost_every, cfg.audit_frames, self._frame_index < t.eager_until)
+        # Right after a boot the audits run every frame; a group whose segment the fit leaves
+        # undetermined is audited on the frames between too, adding markers only.
+        lost, audit, add_only, check_mirror, n_lab = nb_group_selection(
+            t.group_start, t.group_members, t.group_seg, skel.parent, skel.dof_start, skel.dof_count,
+            np.ascontiguousarray(fit.dof_determined, dtype=np.bool_), t.miss, lab, self._frame_index,
+            cfg.reacq_after_frames, cfg.long_lost_frames, cfg.long_lost_every, cfg.audit_frames,
+            self._frame_index < t.eager_until)
         if not (lost | audit | check_mirror).any():
             return
         seg_R = np.asarray(fit.seg2world_R, dtype=np.float64)
@@ -1103,8 +1110,11 @@ class Labeler:
             if flip[g]:
                 if n_found < int(n_lab[g]):
                     continue  # a mirrored labeling is replaced by a proper one with as many markers
-            elif not lost[g] and n_found <= int(n_lab[g]):
-                continue  # an audit keeps the current labels unless the search explains more markers
+            elif not lost[g]:
+                if n_found <= int(n_lab[g]):
+                    continue  # an audit keeps the current labels unless the search explains more markers
+                if add_only[g] and not np.array_equal(found[had >= 0], had[had >= 0]):
+                    continue  # an audit between the audit frames only adds markers to the labels it has
             robbed = lone[np.isin(lab[lone], found[found >= 0])]
             if robbed.size and n_found < min(3, sm.size):
                 # only a rigid labeling of the whole group or of three of its markers (two alone

@@ -141,9 +141,8 @@ def test_a_shank_seen_again_by_one_marker_finds_its_other_markers() -> None:
     undetermined (its parent determined) is now searched every frame (``kernels.nb_group_selection``):
     LANK is labeled from 2095 and the foot, found about the ankle once the tibia is posed, a few
     frames later."""
-    import numpy as np
-
     from vststream.labeling.processor import FrameProcessor
+    from vststream.labeling.score import wanted_points
     from vststream.sim import Simulator, preset
     from vststream.sim.models import load_model
 
@@ -156,9 +155,7 @@ def test_a_shank_seen_again_by_one_marker_finds_its_other_markers() -> None:
     for i in range(1900, 2113):  # from a boot 0.8 s before
         f = sim.frame(i)
         proc.process(f.to_marker_frame())
-        truth = np.full(skel.n_markers, -1)
-        sel = (f.point_subject == 0) & (f.point_marker >= 0)
-        truth[f.point_marker[sel]] = np.flatnonzero(sel)
+        truth = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)
         if 2063 <= i < 2092:
             tib_seen.append(truth[tib] >= 0)
         # LANK by the tibia's audit; the foot, long lost, is searched every ``long_lost_every`` frames

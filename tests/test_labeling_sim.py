@@ -118,6 +118,41 @@ def test_reinitialisation_after_disappearing(demo: Skeleton) -> None:
     assert back_at is not None and back_at - gone[-1] <= BOOT_FRAMES, back_at
 
 
+def test_a_segment_a_search_relabels_is_predicted_where_it_was_found(demo: Skeleton) -> None:
+    """When a search or an audit relabels a segment, its pose jumps from where wrong or missing
+    labels held it to where its markers are: no motion of the body, so no velocity to extrapolate.
+    Extrapolated, the jump threw the next frame's prediction as far again, the segment was lost
+    once more, and so on (the stress-two walk's seed 1 at 10 000 frames: a forearm's wrist pair
+    swapped over and over for 90 frames). On each frame after a search found something, every
+    marker that frame labeled right is predicted within 25 mm of its next point (a fast limb moves
+    ~10 mm a frame at 240 Hz). With the jump extrapolated, 9 of the 48 such frames of this walk
+    had predictions 30-201 mm off."""
+    cfg = preset("stress-occlusion", frames=1000, seed=1)
+    sim = Simulator(demo, cfg)
+    proc = FrameProcessor([("S", demo)], rate_hz=cfg.rate_hz)
+    track = proc._labeler.tracks[0]
+    counters = ("segment_searches_found", "audit_relabels")
+    right: np.ndarray | None = None
+    worst: list[tuple[float, int]] = []
+    for i in range(1000):
+        f = sim.frame(i)
+        if right is not None:
+            pred = track.predictor.predict(1).markers
+            want = wanted_points(f.point_subject, f.point_marker, 0, demo.n_markers)
+            seen = right & (want >= 0)
+            if seen.any():
+                worst.append((float(np.linalg.norm(pred[seen] - f.points[want[seen]], axis=1).max()), i))
+        before = [proc.stats[k] for k in counters]
+        proc.process(f.to_marker_frame())
+        right = None
+        if i >= BOOT_FRAMES and [proc.stats[k] for k in counters] != before:
+            want = wanted_points(f.point_subject, f.point_marker, 0, demo.n_markers)
+            right = (proc.last_labels[0] == want) & (want >= 0)
+    assert len(worst) >= 20  # searches found something on that many frames
+    far = [(round(e, 1), i) for e, i in worst if e > 25.0]
+    assert far == [], far
+
+
 def test_two_subjects_close_together(demo: Skeleton) -> None:
     """Same model twice, 1 m apart, walking side by side: no point claimed twice (checked every
     frame in _run), both tracked, losses recovered."""

@@ -354,6 +354,10 @@ class _Track:
     swap_turn: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (P,) a _turn_pairs pair
     order_tie: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     subtree_dofs: list[IntArray] = field(default_factory=list)  # (S,) DOFs of each segment and its descendants
+    subtree: BoolArray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))  # (S, S) _subtrees
+    #: (S,) segments whose labels this frame's searches or audits changed: the pose they jump to is
+    #: no velocity, so their subtrees' velocity is not extrapolated (``_update_state``)
+    reposed: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     seen_frames: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (M,) frames labeled since the boot
     vouched: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (M,) placed by a chain search
     any_vouched: bool = False  # vouched.any(), kept by _update_state
@@ -403,17 +407,22 @@ def _root_placing_markers(skel: Skeleton) -> IntArray:
     return np.flatnonzero(placed[skel.marker_segment]).astype(np.int64)
 
 
-def _subtree_dofs(skel: Skeleton) -> list[IntArray]:
-    out: list[IntArray] = []
+def _subtrees(skel: Skeleton) -> BoolArray:
+    """(S, S): row s marks segment s and its descendants."""
+    out = np.zeros((skel.n_segments, skel.n_segments), dtype=bool)
     for s in range(skel.n_segments):
         segs = [s]
         k = 0
         while k < len(segs):
             segs.extend(int(c) for c in np.flatnonzero(skel.parent == segs[k]))
             k += 1
-        d = [np.arange(int(skel.dof_start[x]), int(skel.dof_start[x]) + int(skel.dof_count[x])) for x in segs]
-        out.append(np.concatenate(d).astype(np.int64) if d else np.zeros(0, dtype=np.int64))
+        out[s, segs] = True
     return out
+
+
+def _subtree_dofs(skel: Skeleton) -> list[IntArray]:
+    dof_segment = np.repeat(np.arange(skel.n_segments), skel.dof_count)
+    return [np.flatnonzero(row[dof_segment]).astype(np.int64) for row in _subtrees(skel)]
 
 
 def _swap_pairs(skel: Skeleton, groups: list[tuple[int, IntArray]], ref: FloatArray,
@@ -583,6 +592,8 @@ class Labeler:
             vouched=np.zeros(m, dtype=bool),
             swap_pairs=pairs,
             subtree_dofs=_subtree_dofs(skel),
+            subtree=_subtrees(skel),
+            reposed=np.zeros(skel.n_segments, dtype=bool),
             swap_priors=[prior_dofs(skel, segs) for _, _, segs in pairs],
             swap_due=np.zeros(len(pairs), dtype=bool),
             swap_a=np.array([a for a, _, _ in pairs], dtype=np.int64),
@@ -786,6 +797,7 @@ class Labeler:
             for i in tracked:
                 nb_claim(labels[i], taken, _NO_INDICES)
             for i in tracked:
+                before = labels[i].copy()
                 if self.tracks[i].free_children:
                     self._search_free_children(self.tracks[i], labels[i], fits1[i], points, taken)
                     if self._check_free_flips(self.tracks[i], labels[i], fits1[i], points, taken):
@@ -796,6 +808,9 @@ class Labeler:
                     q_chain = self._audit_swaps(self.tracks[i], labels[i], fits1[i], points)
                 if q_chain is not None:
                     chain_q[i] = q_chain
+                if not nb_same_labels(labels[i], before):
+                    t = self.tracks[i]
+                    t.reposed[np.unique(t.skel.marker_segment[labels[i] != before])] = True
         # ---- rigidity: labels on one rigid body must keep their model distances (catches swaps)
         for i in tracked:
             self._rigid_consistency(self.tracks[i], labels[i], points)
@@ -1385,8 +1400,15 @@ class Labeler:
             else:
                 if self.config.root_velocity and t.root_trans_dofs.size:
                     frozen_dofs[t.root_trans_dofs] = False  # moved by the fit: see root_velocity
+                if nb_any(t.reposed):
+                    # a segment a search relabeled jumps from where its wrong or missing labels held
+                    # it: extrapolated, that jump would throw the next prediction as far again
+                    sub = np.asarray(t.subtree[t.reposed].any(axis=0), dtype=np.bool_)
+                    frozen_dofs |= sub[t.dof_segment]
+                    frozen_markers |= sub[t.skel.marker_segment]
                 t.predictor.update(q, x, gap=gap, frozen_dofs=frozen_dofs, frozen_markers=frozen_markers)
             t.fit = fit
+        t.reposed[:] = False
 
     def _try_boot(
         self, t: _Track, points: FloatArray, claimed: BoolArray, valid: BoolArray, forced: IntArray | None

@@ -59,6 +59,23 @@ def test_batch_matches_single_states() -> None:
         np.testing.assert_allclose(forward(skel, qs[i]).markers[0], batch[i], atol=1e-12)
 
 
+@pytest.mark.parametrize("model", ["demo", "vst/cadop-pyCGM/RoboSM.vsk"])
+def test_compiled_batch_markers_equal_forward(model: str) -> None:
+    """``forward_markers`` (calibration's residuals) is ``forward(...).markers``, compiled."""
+    from vststream.kinematics.jacobian import forward_markers
+    from vststream.template import load, load_demo
+
+    if model == "demo":
+        skel = compile(load_demo())
+    else:
+        from tests.conftest import shared_data
+
+        skel = compile(load(shared_data(model)))
+    qs = skel.zero_state()[None, :] + np.random.default_rng(3).normal(0, 0.6, (7, skel.n_dof))
+    np.testing.assert_allclose(forward_markers(skel, qs), forward(skel, qs).markers, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(forward_markers(skel, qs[2]), forward(skel, qs[2]).markers, rtol=0, atol=1e-9)
+
+
 def _file(post: str, pre_o: str = "0 0 0") -> bytes:
     return f"""<?xml version="1.0"?>
 <KinematicModel VERSION="{'3.2' if 'INVERSE' in post else '2.5'}">

@@ -40,6 +40,7 @@ import numpy.typing as npt
 from vststream.errors import CalibrationError
 from vststream.geometry.rotations import matrix_to_helical
 from vststream.kinematics.forward import forward
+from vststream.kinematics.jacobian import forward_markers
 from vststream.kinematics.tree import JointType, Skeleton
 from vststream.template.expressions import evaluate, is_constant
 from vststream.template.model import TemplateModel
@@ -344,7 +345,7 @@ class _Problem:
     # -- residuals
     def residual(self, sk: Skeleton, q: FloatArray) -> FloatArray:
         """(F, 3M) model - observed, zero where unseen."""
-        x = forward(sk, q).markers
+        x = forward_markers(sk, q)
         f = x.shape[0]
         return (x - self.obs).reshape(f, -1) * self.rowmask
 

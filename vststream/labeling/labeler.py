@@ -810,7 +810,7 @@ class Labeler:
                     chain_q[i] = q_chain
                 if not nb_same_labels(labels[i], before):
                     t = self.tracks[i]
-                    t.reposed[np.unique(t.skel.marker_segment[labels[i] != before])] = True
+                    t.reposed[t.skel.marker_segment[labels[i] != before]] = True
         # ---- rigidity: labels on one rigid body must keep their model distances (catches swaps)
         for i in tracked:
             self._rigid_consistency(self.tracks[i], labels[i], points)

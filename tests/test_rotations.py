@@ -101,7 +101,7 @@ def test_batch_shapes() -> None:
     np.testing.assert_allclose(matrix_to_helical(helical_to_matrix(v)), v, atol=1e-9)
 
 
-def test_one_vector_takes_the_scalar_path_with_the_batch_result() -> None:
+def test_one_vector_gives_the_batch_result() -> None:
     rng = np.random.default_rng(4)
     vs = np.concatenate([rng.normal(0, 2, (300, 3)), rng.normal(0, 1e-7, (30, 3)), rng.normal(0, 1e-5, (30, 3)),
                          np.zeros((1, 3)), [[np.pi, 0, 0], [0, 0, -np.pi]]])

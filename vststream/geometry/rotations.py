@@ -10,8 +10,6 @@ helical via ``atan2``). Quaternions are returned with ``w >= 0``; helical vector
 
 from __future__ import annotations
 
-import math
-
 import numba
 import numpy as np
 import numpy.typing as npt
@@ -37,8 +35,10 @@ def skew(v: npt.ArrayLike) -> FloatArray:
 def helical_to_matrix(v: npt.ArrayLike) -> FloatArray:
     """Rodrigues' formula. (..., 3) -> (..., 3, 3)."""
     a = np.asarray(v, dtype=np.float64)
-    if a.shape == (3,):
-        return _one_helical_to_matrix(float(a[0]), float(a[1]), float(a[2]))
+    if a.shape == (3,) and not a.any():
+        # the zero rotation, exactly what the formula gives: skeleton compilation asks for ~40 a
+        # compile (the files' zero PRE-/POST-ORIENTATIONs), where numpy's per-call cost dominated
+        return np.eye(3)
     theta2 = np.einsum("...i,...i->...", a, a)
     theta = np.sqrt(theta2)
     small = theta < _SMALL
@@ -50,27 +50,6 @@ def helical_to_matrix(v: npt.ArrayLike) -> FloatArray:
     eye = np.broadcast_to(np.eye(3), k.shape)
     out: FloatArray = eye + s[..., None, None] * k + c[..., None, None] * (k @ k)
     return out
-
-
-def _one_helical_to_matrix(x: float, y: float, z: float) -> FloatArray:
-    """``helical_to_matrix`` of one vector in scalar arithmetic (skeleton compilation makes ~40
-    of these per compile, where numpy's per-call cost was most of the time): the same formula,
-    equal to the batch path to rounding."""
-    theta2 = x * x + y * y + z * z
-    theta = math.sqrt(theta2)
-    if theta < _SMALL:
-        s = 1.0 - theta2 / 6.0
-        c = 0.5 - theta2 / 24.0
-    else:
-        s = math.sin(theta) / theta
-        c = (1.0 - math.cos(theta)) / theta2
-    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
-    # I + s K + c K², K the cross-product matrix of (x, y, z); K² = v vᵀ − θ² I
-    return np.array([
-        [1.0 - c * (yy + zz), c * xy - s * z, c * xz + s * y],
-        [c * xy + s * z, 1.0 - c * (xx + zz), c * yz - s * x],
-        [c * xz - s * y, c * yz + s * x, 1.0 - c * (xx + yy)],
-    ])
 
 
 def quat_to_matrix(q: npt.ArrayLike) -> FloatArray:

@@ -578,36 +578,17 @@ def marker_jacobian_numba(skel: Skeleton, q: npt.ArrayLike, layout: TangentLayou
     return jac
 
 
-@njit
-def nb_forward_markers(
-    parent: IntArray,
-    joint_type: IntArray,
-    dof_start: IntArray,
-    pre_R: FloatArray,
-    pre_t: FloatArray,
-    post_R: FloatArray,
-    post_t: FloatArray,
-    axes: FloatArray,
-    marker_segment: IntArray,
-    marker_local: FloatArray,
-    q: FloatArray,
-    markers: FloatArray,
-) -> None:
-    """``nb_forward`` of a batch of states q (B, D): marker positions into markers (B, M, 3)."""
-    n = parent.shape[0]
-    seg_R = np.empty((n, 3, 3))
-    seg_t = np.empty((n, 3))
-    jnt_R = np.empty((n, 3, 3))
-    jnt_t = np.empty((n, 3))
-    for b in range(q.shape[0]):
-        nb_forward(parent, joint_type, dof_start, pre_R, pre_t, post_R, post_t, axes, marker_segment, marker_local,
-                   q[b], seg_R, seg_t, jnt_R, jnt_t, markers[b])
-
 
 def forward_markers(skel: Skeleton, q: npt.ArrayLike) -> FloatArray:
-    """``forward(skel, q).markers`` compiled: (B, M, 3) for q (B, D) or (1, M, 3) for q (D,)."""
+    """``forward(skel, q).markers`` through ``nb_forward``, state by state: (B, M, 3) for q (B, D),
+    (1, M, 3) for q (D,)."""
     qa = np.ascontiguousarray(np.asarray(q, dtype=np.float64).reshape(-1, skel.n_dof))
+    n = skel.n_segments
+    seg_R, seg_t = np.empty((n, 3, 3)), np.empty((n, 3))
+    jnt_R, jnt_t = np.empty((n, 3, 3)), np.empty((n, 3))
+    local = np.ascontiguousarray(skel.marker_local)
     out = np.empty((qa.shape[0], skel.n_markers, 3))
-    nb_forward_markers(skel.parent, skel.joint_type, skel.dof_start, skel.pre_R, skel.pre_t, skel.post_R, skel.post_t,
-                       skel.axes, skel.marker_segment, np.ascontiguousarray(skel.marker_local), qa, out)
+    for b in range(qa.shape[0]):
+        nb_forward(skel.parent, skel.joint_type, skel.dof_start, skel.pre_R, skel.pre_t, skel.post_R, skel.post_t,
+                   skel.axes, skel.marker_segment, local, qa[b], seg_R, seg_t, jnt_R, jnt_t, out[b])
     return out

@@ -281,18 +281,26 @@ class LaggingSource(ListSource):
 
 
 async def _stalled_stream(mode: str, stale_after_us: int = STALE_AFTER_US) -> tuple[list[int], Registry]:
-    """40 frames 10 ms apart, but 20..29 come at once, 100 ms late (they waited in a socket
-    buffer): the frame numbers published, and the metrics. (3 ms apart, a loop held up 3 ms on a
-    slow, shared machine once had two fresh frames waiting and rightly kept only the newer.)"""
+    """40 frames 30 ms apart, but 20..29 come at once, 100 ms late (they waited in a socket
+    buffer): the frame numbers published, and the metrics. (3 ms, then 10 ms apart, a loop held
+    up that long on a slow, shared machine once had two fresh frames waiting and rightly kept only
+    the newer.) It runs until the last frame, 39, is published (at most 5 s), not for a fixed
+    time: on a loaded machine the sleeps between frames take longer than they add up to."""
     out = Collect()
     reg = Registry()
     pipe = Pipeline(
         sources=[SourceSlot(url="list://a", factory=lambda: LaggingSource(
-            40, lambda i: 100_000 if 20 <= i < 30 else 0, lambda i: 0 if 20 < i < 30 else 0.010))],
+            40, lambda i: 100_000 if 20 <= i < 30 else 0, lambda i: 0 if 20 < i < 30 else 0.030))],
         routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))], publishers=[out], metrics=reg,
         restart_sources=False, processing=mode, stale_after_us=stale_after_us,
     )
-    await _run(pipe, 0.6)
+
+    async def until_the_last() -> None:
+        deadline = time.monotonic() + 5.0
+        while not any(f.frame == 39 for f in out.frames) and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+
+    await _run(pipe, 0.05, during=until_the_last)
     return [f.frame for f in out.frames], reg
 
 
@@ -304,10 +312,15 @@ async def test_stale_frames_are_dropped_unprocessed_and_a_clock_jump_is_followed
         assert set(got) == set(range(40)) - set(range(20, 29)), mode
         assert reg.get("vststream_stale_dropped_total") == 9
         assert reg.get("vststream_dropped_total", stage="process") == 9
-    # pipeline.stale_after_ms = 200: a 100 ms stall is within it, every frame is kept
-    got, reg = await _stalled_stream("auto", stale_after_us=200_000)
-    assert got == list(range(40))
+    # pipeline.stale_after_ms = 1000: a 100 ms stall is well within it (with room for a loaded
+    # machine's own delays), no frame is stale. On a loaded machine the stage can still fall
+    # behind the burst of 20..29 and keep only the newest waiting frame (latest wins): such a
+    # drop is counted, and every frame outside the burst is published, in order
+    got, reg = await _stalled_stream("auto", stale_after_us=1_000_000)
     assert reg.get("vststream_stale_dropped_total") == 0
+    assert got == sorted(got)
+    assert set(range(20)) | set(range(29, 40)) <= set(got)
+    assert len(got) + reg.get("vststream_dropped_total", stage="process") == 40
     # from frame 10 on, the capture clock is 5 s behind for good, the frames come one at a time:
     # nothing newer is ever waiting, so none is dropped. 25 ms apart, so that "one at a time" holds
     # on a slow, shared machine too (4 ms apart, a loop held up 4 ms once had two frames waiting,
@@ -415,6 +428,10 @@ async def _callback_stream(url: str, send: Callable[[Pipeline], Awaitable[None]]
         routes=[Route(sources=(0,), processor=EchoProcessor(SKEL))], publishers=[out], metrics=reg,
         restart_sources=False, processing=mode, raw_taps=raw_taps, stale_after_us=stale_after_us,
     )
+    # "auto": an echo frame is cheap, but on a loaded machine its worker thread can wake more than
+    # the 10 ms budget late, and the route would stay in the worker; these tests are about the
+    # paths a cheap frame takes, not about the budget
+    pipe.inline_budget_us = 100_000
     await _run(pipe, 0.2, during=lambda: send(pipe))
     return [f.frame for f in out.frames], reg, pipe
 

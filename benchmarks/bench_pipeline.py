@@ -23,6 +23,11 @@ busy-waits the last ``--spin-ms`` of the gap, as a loop that woke just before ea
 
 ``--rate`` simulates another capture rate; ``--labeler-rate`` gives the labeler a rate of its own
 (default: the simulation's; ``follow``: measured from the frames, as the daemon does).
+
+``--gc daemon`` (the default) times the frames under the garbage-collector settings ``vststream
+serve`` runs with (``vststream.daemon.freeze_gc``: what start-up built frozen out of the collector,
+a young-generation threshold of 10 000), set after the warm-up; ``--gc default`` under Python's
+own (700 allocations, nothing frozen).
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from vststream.daemon import freeze_gc, unfreeze_gc
 from vststream.kinematics import compile as compile_model
 from vststream.labeling.processor import FrameProcessor
 from vststream.sim import Simulator, preset
@@ -70,7 +76,7 @@ def _pause(gap_s: float, mode: str, spin_s: float = 0.0) -> None:
 
 def bench(n_subjects: int, frames: int, warmup: int, repeats: int, seed: int, gap_s: float = 0.0,
           gap_mode: str = "sleep", rate_hz: float = 240.0, labeler_rate: str | None = None,
-          spin_s: float = 0.0) -> dict[str, float]:
+          spin_s: float = 0.0, gc_mode: str = "daemon") -> dict[str, float]:
     skel, names, mfs = _frames(n_subjects, frames + warmup, seed, rate_hz)
     lab_rate = None if labeler_rate == "follow" else float(labeler_rate) if labeler_rate else rate_hz
     runs = []
@@ -78,6 +84,7 @@ def bench(n_subjects: int, frames: int, warmup: int, repeats: int, seed: int, ga
         proc = FrameProcessor([(n, skel) for n in names], rate_hz=lab_rate)
         for f in mfs[:warmup]:
             proc.process(f)
+        gc_before = freeze_gc() if gc_mode == "daemon" else None
         wall = np.empty(frames)
         cpu = np.empty(frames)
         lab = np.empty(frames)
@@ -91,6 +98,8 @@ def bench(n_subjects: int, frames: int, warmup: int, repeats: int, seed: int, ga
             cpu[i] = (time.thread_time_ns() - c0) / 1000.0
             lab[i] = pf.latency_us["label"]
             sol[i] = pf.latency_us["solve"]
+        if gc_before is not None:
+            unfreeze_gc(gc_before)
         tracking = proc.stats["subjects_tracking"]
         runs.append({
             "fps": frames / (wall.sum() / 1e6),
@@ -121,17 +130,19 @@ def main() -> int:
     ap.add_argument("--rate", type=float, default=240.0, help="capture rate of the simulation (Hz)")
     ap.add_argument("--labeler-rate", default=None,
                     help="the labeler's rate: Hz, or 'follow' (measured from the frames, as the daemon does)")
+    ap.add_argument("--gc", choices=["daemon", "default"], default="daemon",
+                    help="garbage-collector settings while timing: the daemon's (freeze_gc) or Python's own")
     args = ap.parse_args()
     print(f"cpu count {os.cpu_count()}, load average {os.getloadavg()[0]:.2f}, frames {args.frames} x {args.repeats} repeats"
           + (f", {args.gap_ms} ms {args.gap} before each frame" if args.gap_ms > 0 else ", back to back")
           + (f" (the last {args.spin_ms} ms spun)" if args.gap == "sleep-spin" else "")
-          + f", {args.rate:g} Hz, labeler at {args.labeler_rate or args.rate}")
+          + f", {args.rate:g} Hz, labeler at {args.labeler_rate or args.rate}, gc {args.gc}")
     print("wall = elapsed time (includes other processes on a shared machine); cpu = this thread's CPU time")
     print("subjects markers | frames/s wall | frames/s cpu | process() wall p50/p99 us | cpu p50/p99 us"
           " | label p50/p99 us | solve p50/p99 us | tracking")
     for ns in (int(x) for x in args.subjects.split(",")):
         r = bench(ns, args.frames, args.warmup, args.repeats, args.seed, args.gap_ms / 1000.0, args.gap, args.rate,
-                  args.labeler_rate, args.spin_ms / 1000.0)
+                  args.labeler_rate, args.spin_ms / 1000.0, args.gc)
         print(f"{int(r['subjects']):8d} {int(r['markers']):7d} | {r['fps']:13.0f} | {r['cpu_fps']:12.0f}"
               f" | {r['wall_p50']:7.0f} / {r['wall_p99']:6.0f} | {r['cpu_p50']:6.0f} / {r['cpu_p99']:6.0f}"
               f" | {r['label_p50']:6.0f} / {r['label_p99']:6.0f} | {r['solve_p50']:6.0f} / {r['solve_p99']:6.0f}"

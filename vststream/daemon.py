@@ -119,6 +119,24 @@ def marker_positions_of(skel: Skeleton) -> dict[str, MarkerPlacement]:
     }
 
 
+def freeze_gc() -> tuple[int, int, int]:
+    """The daemon's garbage-collector settings once it runs: everything built so far frozen out of
+    the collector, the young-generation threshold ``GC_GEN0_THRESHOLD``. Returns the thresholds
+    before, for ``unfreeze_gc``."""
+    before = gc.get_threshold()
+    if GC_GEN0_THRESHOLD > 0:
+        gc.collect()
+        gc.freeze()
+        gc.set_threshold(GC_GEN0_THRESHOLD, before[1], before[2])
+    return before
+
+
+def unfreeze_gc(threshold: tuple[int, int, int]) -> None:
+    """Undo ``freeze_gc``: the thresholds it returned, nothing frozen."""
+    gc.set_threshold(*threshold)
+    gc.unfreeze()
+
+
 def default_processor_factory(subjects: Sequence[Subject]) -> Processor:
     """The labeler + solver (``vststream.labeling.processor.FrameProcessor``), warmed up."""
     t0 = time.perf_counter()
@@ -497,12 +515,7 @@ class Daemon:
                 hists[min(2, int(info.get("generation", 2)))].observe((time.perf_counter_ns() - started[0]) / 1000.0)
 
         gc.callbacks.append(on_gc)
-        self._gc_restore = (on_gc, gc.get_threshold())
-        if GC_GEN0_THRESHOLD > 0:
-            gc.collect()
-            gc.freeze()
-            _, g1, g2 = gc.get_threshold()
-            gc.set_threshold(GC_GEN0_THRESHOLD, g1, g2)
+        self._gc_restore = (on_gc, freeze_gc())
 
     def _untune_gc(self) -> None:
         if self._gc_restore is None:
@@ -511,8 +524,7 @@ class Daemon:
         self._gc_restore = None
         with contextlib.suppress(ValueError):
             gc.callbacks.remove(cb)
-        gc.set_threshold(*threshold)
-        gc.unfreeze()
+        unfreeze_gc(threshold)
 
     async def _loop_lag_probe(self) -> None:
         """How late the event loop wakes a 10 ms timer: the cost of everything else sharing the loop."""

@@ -504,7 +504,8 @@ def nb_dof_axes(
                     for j in range(3):
                         rot[i, j] = jnt_R[s, i, j]
             else:
-                nb_left_jacobian(q[d0], q[d0 + 1], q[d0 + 2], False, e0)
+                # bool(False): of type bool, not a literal: one nb_left_jacobian for both values
+                nb_left_jacobian(q[d0], q[d0 + 1], q[d0 + 2], bool(False), e0)
                 for i in range(3):
                     for j in range(3):
                         rot[i, j] = jnt_R[s, i, 0] * e0[0, j] + jnt_R[s, i, 1] * e0[1, j] + jnt_R[s, i, 2] * e0[2, j]

@@ -330,7 +330,7 @@ def nb_build(
             for j in range(nd):
                 p[i, j] = 1.0 if i == j else 0.0
         if rot_mode[s] == 1:
-            nb_left_jacobian(q[d0], q[d0 + 1], q[d0 + 2], True, jl)
+            nb_left_jacobian(q[d0], q[d0 + 1], q[d0 + 2], bool(True), jl)
             for i in range(3):
                 for j in range(3):
                     p[i, j] = jl[i, j]
@@ -366,7 +366,7 @@ def nb_add_hold(dof_start: IntArray, dof_count: IntArray, rot_mode: IntArray, q:
         d0 = dof_start[s]
         nd = dof_count[s]
         if rot_mode[s] == 1:
-            nb_left_jacobian(q[d0], q[d0 + 1], q[d0 + 2], True, jl)
+            nb_left_jacobian(q[d0], q[d0 + 1], q[d0 + 2], bool(True), jl)
             for i in range(3):
                 for j in range(3):
                     acc = 0.0
@@ -604,9 +604,12 @@ def nb_fit(
                q, seg_R, seg_t, jnt_R, jnt_t, markers)
     hold = np.zeros(d)
     nb_dof_axes(joint_type, dof_start, axes, rot_mode, q, jnt_R, jnt_t, axis, pivot)
+    # bool(True), not True: a constant flag is typed as a literal, and numba compiles the callee
+    # once per literal value. Both calls here (and both of nb_cholesky's, nb_left_jacobian's)
+    # share one machine code: a fresh install compiles nb_build once (6-7 s here), not twice.
     nb_build(parent, joint_type, dof_start, dof_count, rot_mode, dof_kind, chain, chain_len, marker_segment, seg_R,
              markers, axis, pivot, observed, used, user_w, w_local, q, qs, free, prior_info, prior_mean,
-             hold, H, g, H_geo, True, robust)
+             hold, H, g, H_geo, bool(True), robust)
     # The factorisations run in the order elim (every segment after its subtree): a, lo, fst,
     # rhs and dp are in that order, H, g, delta and the rest in the state's.
     fr_e = np.empty(d, dtype=np.bool_)
@@ -626,7 +629,7 @@ def nb_fit(
             a[i, i] = 1.0
     fst = np.empty(d, dtype=np.int64)
     nb_envelope(a, fst)
-    nb_cholesky(a, lo, fst, ridge_e, True)
+    nb_cholesky(a, lo, fst, ridge_e, bool(True))
     # independent blocks (several roots): block b..e-1 when no row from e on reaches before e
     blk_end = np.empty(d, dtype=np.int64)
     end = d
@@ -699,7 +702,7 @@ def nb_fit(
                 a[i, i] = 1.0
                 rhs[i] = 0.0
         nb_envelope(a, fst)
-        ok = nb_cholesky(a, lo, fst, ridge_e, False)
+        ok = nb_cholesky(a, lo, fst, ridge_e, bool(False))
         if ok:
             nb_chol_solve(lo, fst, rhs, dp)
             for i in range(d):
@@ -746,7 +749,7 @@ def nb_fit(
                 nb_dof_axes(joint_type, dof_start, axes, rot_mode, q, jnt_R, jnt_t, axis, pivot)
                 nb_build(parent, joint_type, dof_start, dof_count, rot_mode, dof_kind, chain, chain_len, marker_segment,
                          seg_R, markers, axis, pivot, observed, used, user_w, w_local, q, qs, free, prior_info,
-                         prior_mean, hold, H, g, H_geo, False, robust)
+                         prior_mean, hold, H, g, H_geo, bool(False), robust)
         else:
             if snorm < tol:
                 converged = True

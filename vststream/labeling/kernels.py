@@ -42,6 +42,8 @@ Inputs are float64 / int64 / bool C-contiguous arrays; in-place outputs are arra
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import numpy.typing as npt
 
@@ -50,6 +52,8 @@ from vststream.jit import njit
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
+#: an index or count a kernel takes: a Python int, or an ``np.int64`` (see ``nb_pairwise_sum``)
+Index = int | np.signedinteger[Any]
 
 
 @njit
@@ -123,7 +127,7 @@ def nb_prediction_sigma(
 
 
 @njit
-def _pairwise_leaf(a: FloatArray, lo: int, n: int) -> float:  # pragma: no cover - compiled
+def _pairwise_leaf(a: FloatArray, lo: Index, n: Index) -> float:  # pragma: no cover - compiled
     """numpy's pairwise sum of a block of at most 128 entries (8 partial sums)."""
     if n < 8:
         res = 0.0
@@ -161,12 +165,17 @@ _PAIRWISE_STACK = 64
 
 
 @njit
-def nb_pairwise_sum(a: FloatArray, lo: int, n: int) -> float:  # pragma: no cover - compiled
+def nb_pairwise_sum(a: FloatArray, lo: Index, n: Index) -> float:  # pragma: no cover - compiled
     """Sum of a[lo : lo + n] in numpy's pairwise order (``np.add.reduce`` on a contiguous
     float64 vector), so that means computed here equal numpy's bit for bit. Iterative (an explicit
-    stack): numba's on-disk cache does not reload recursive functions safely."""
+    stack): numba's on-disk cache does not reload recursive functions safely.
+
+    Callers pass counters that start as ``np.int64(0)``, not ``0``: while numba infers types, a
+    counter set to the constant 0 is briefly a literal, and a kernel called with it then was
+    compiled for that literal too (a second compile of this function, a third of
+    ``_pairwise_leaf``, on a fresh install)."""
     if n <= 128:
-        return _pairwise_leaf(a, lo, n)
+        return _pairwise_leaf(a, np.int64(lo), n)
     s_lo = np.empty(_PAIRWISE_STACK, dtype=np.int64)
     s_n = np.empty(_PAIRWISE_STACK, dtype=np.int64)
     s_stage = np.empty(_PAIRWISE_STACK, dtype=np.int64)
@@ -249,7 +258,7 @@ def nb_update_state(
         if has_markers[s] and not seen[s] and min_miss[s] + gap >= reacq_after_frames:
             seg_lost[s] = True
     sq = np.empty(m)
-    n_upd = 0
+    n_upd = np.int64(0)  # int64 from the start, not literal 0: see nb_pairwise_sum
     for k in range(m):
         if lab[k] >= 0 and np.isfinite(resid[k]):
             r2 = resid[k] * resid[k]
@@ -524,7 +533,7 @@ def _det3(a: FloatArray, i: int, j: int, k: int) -> float:  # pragma: no cover -
 
 
 @njit
-def _mirror_image(rel_m: FloatArray, mi: IntArray, rel_p: FloatArray, pi: IntArray, n: int,
+def _mirror_image(rel_m: FloatArray, mi: IntArray, rel_p: FloatArray, pi: IntArray, n: Index,
                   chiral_min: float) -> bool:  # pragma: no cover - compiled
     """Whether points rel_p[pi[:n]] are a mirror image of model markers rel_m[mi[:n]] (both about
     the joint centre): the handedness of the model's widest triple (cofactor determinants)."""
@@ -672,7 +681,7 @@ def nb_pose_markers(lab: IntArray, points: FloatArray, model: FloatArray) -> tup
     markers = np.full((m, 3), np.nan)
     resid = np.full(m, np.nan)
     sq = np.empty(m)
-    n = 0
+    n = np.int64(0)  # not literal 0: see nb_pairwise_sum
     for k in range(m):
         p = lab[k]
         if p < 0:
@@ -1147,7 +1156,7 @@ def nb_segment_combos(
         for j in range(k - 1, -1, -1):
             idx[j] = r % n_cands[j]
             r //= n_cands[j]
-        ns = 0
+        ns = np.int64(0)  # not literal 0: see nb_pairwise_sum
         for j in range(k):
             combo[j] = cands[j, idx[j]]
             if combo[j] >= 0:

@@ -55,7 +55,7 @@ def _child(tree: Path, frames_file: Path, warmup: int, mark: Path) -> None:
 def _wait_for(path: Path, proc: subprocess.Popen[bytes], what: str) -> None:
     while not path.exists():
         if proc.poll() is not None:
-            raise SystemExit(f"the process under valgrind exited ({proc.returncode}) before {what}")
+            raise SystemExit(f"the measured process exited ({proc.returncode}) before {what}")
         time.sleep(0.5)
 
 

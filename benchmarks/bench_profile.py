@@ -63,14 +63,17 @@ def _child(tree: Path, frames_file: Path, warmup: int, mark: Path, gc_mode: str)
     for f in frames[warmup:]:
         proc.process(f)
     cpu_us = (time.thread_time_ns() - t0) / 1000.0 / max(len(frames) - warmup, 1)
-    mark.write_text(f"{cpu_us:.1f}")
+    _cpu_file(mark).write_text(f"{cpu_us:.1f}")  # before the mark: the parent reads it once the mark is there
+    mark.write_text("done")
 
 
-def _wait_for(path: Path, proc: subprocess.Popen[bytes], what: str) -> None:
-    while not path.exists() or not path.read_text():
-        if proc.poll() is not None:
-            raise SystemExit(f"the profiled process exited ({proc.returncode}) before {what}")
-        time.sleep(0.1)
+def _cpu_file(mark: Path) -> Path:
+    return mark.with_suffix(".cpu")
+
+
+def group_of(obj: str) -> str:
+    """The ``GROUPS`` label of a shared object: the first whose pattern matches, else "other"."""
+    return next((label for label, pat in GROUPS if pat.search(obj)), "other")
 
 
 def shares(report: str) -> tuple[dict[str, float], dict[str, float]]:
@@ -103,6 +106,7 @@ def main() -> None:
     if shutil.which("perf") is None:
         raise SystemExit("perf not found: install it (apt-get install -y linux-perf)")
     sys.path.insert(0, str(tree / "benchmarks"))
+    from bench_instructions import _wait_for
     from bench_pipeline import _frames  # the checkout's own frames: the target walk of bench_pipeline
 
     skel, names, frames = _frames(1, a.warmup + a.frames, a.seed, 240.0)
@@ -121,7 +125,7 @@ def main() -> None:
         time.sleep(0.5)  # perf attaches before the sampled frames start
         mark.unlink()
         _wait_for(mark, child, "the sampled frames ended")
-        cpu_us = float(mark.read_text())
+        cpu_us = float(_cpu_file(mark).read_text())
         perf.send_signal(signal.SIGINT)
         _, err = perf.communicate(timeout=60)
         child.wait(timeout=60)
@@ -133,13 +137,12 @@ def main() -> None:
     total = sum(dso.values()) or 1.0
     print(f"tree {tree}, demo model, target walk seed {a.seed}: {a.frames} frames sampled after {a.warmup}, "
           f"gc {a.gc}, {cpu_us:.0f} µs CPU a frame while sampled")
-    rest = dict(dso)
-    for label, pat in GROUPS:
-        share = sum(v for k, v in dso.items() if pat.search(k))
-        for k in [k for k in rest if pat.search(k)]:
-            del rest[k]
-        print(f"  {100.0 * share / total:5.1f} %  {label}")
-    print(f"  {100.0 * sum(rest.values()) / total:5.1f} %  other")
+    by_group: dict[str, float] = {}
+    for obj, v in dso.items():
+        g = group_of(obj)
+        by_group[g] = by_group.get(g, 0.0) + v
+    for label in [label for label, _ in GROUPS] + ["other"]:
+        print(f"  {100.0 * by_group.get(label, 0.0) / total:5.1f} %  {label}")
     gc_share = sum(v for k, v in sym.items() if GC_SYMBOLS.search(k))
     print(f"  of which the garbage collector: {100.0 * gc_share / total:.1f} %")
 

@@ -8,6 +8,8 @@ and compared bit for bit.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from scipy.optimize import linear_sum_assignment
@@ -169,7 +171,10 @@ def test_pairwise_sum_matches_numpy_mean() -> None:
 
 def test_prior_dev2_matches_the_numpy_wrap_and_sum() -> None:
     """``chains.prior_cost``'s sum was ``np.sum(dev * dev / var)`` with dev = np.angle(np.exp(1j·x)):
-    the kernel gives it bit for bit, turns past ±π and many turns included."""
+    the kernel gives it, turns past ±π and many turns included. Bit for bit with the wrap computed
+    by the C library's atan2(sin x, cos x), which the kernel calls, in numpy's pairwise order. numpy's
+    own sin and cos are SIMD routines on CPUs with AVX-512 and differ from the C library's by an ulp
+    now and then (3 of these 36 sums on an AMD EPYC VM): within 1e-14 of those."""
     rng = np.random.default_rng(12)
     for n in [1, 2, 3, 7, 8, 9, 15, 16, 17, 40, 129, 300]:
         for scale in (0.5, 3.0, 40.0):
@@ -177,8 +182,11 @@ def test_prior_dev2_matches_the_numpy_wrap_and_sum() -> None:
             idx = rng.permutation(n + 5)[:n].astype(np.int64)
             mean = rng.normal(0.0, 1.0, n)
             var = rng.uniform(0.01, 2.0, n)
+            got = nb_prior_dev2(q, idx, mean, var)
+            dev_c = np.array([math.atan2(math.sin(x), math.cos(x)) for x in q[idx] - mean])
+            assert got == float(np.sum(dev_c * dev_c / var))
             dev = np.angle(np.exp(1j * (q[idx] - mean)))
-            assert nb_prior_dev2(q, idx, mean, var) == float(np.sum(dev * dev / var))
+            assert got == pytest.approx(float(np.sum(dev * dev / var)), rel=1e-14, abs=0.0)
     assert nb_prior_dev2(np.zeros(3), np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0)) == 0.0
 
 

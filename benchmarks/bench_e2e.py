@@ -376,6 +376,8 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
         env["VSTSTREAM_PIPELINE_BUSY_POLL_ABOVE_HZ"] = str(args.busy_poll_above_hz)
     if args.stale_after_ms is not None:
         env["VSTSTREAM_PIPELINE_STALE_AFTER_MS"] = str(args.stale_after_ms)
+    if args.cpu_latency_us is not None:
+        env["VSTSTREAM_PIPELINE_CPU_LATENCY_US"] = str(args.cpu_latency_us)
     prefix = ["-m", "cProfile", "-o", args.profile_daemon] if args.profile_daemon else []
     daemon = subprocess.Popen(
         [sys.executable, *prefix, "-m", "vststream", "serve", "--source", f"udp://127.0.0.1:{src_port}",
@@ -386,6 +388,7 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
     warm = int(rate * args.warmup_seconds)
     n_frames = int(rate * seconds)
     emit: subprocess.Popen[bytes] | None = None
+    in_force: int | None = None
     try:
         for _ in range(600):
             try:
@@ -418,6 +421,7 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
                 break
             time.sleep(0.02)
         rss0, cpu0, t0 = _rss_mb(daemon.pid), _cpu_s(daemon.pid), time.monotonic()
+        in_force = _cpu_latency_in_force()
         ccpu0, pre0 = _cpu_s(clients.pid), _preempted(daemon.pid)
         rss_mid = []
         while emit.poll() is None:
@@ -494,6 +498,7 @@ def run_scenario(name: str, rate: int, n_clients: int, seconds: float, args: arg
         "daemon_nice": args.daemon_nice,
         "stale_after_ms": args.stale_after_ms,
         "busy_poll_above_hz": args.busy_poll_above_hz,
+        "cpu_latency_us": args.cpu_latency_us, "cpu_latency_in_force_us": in_force,
         "emitter_pregenerated": not args.emitter_lazy,
         "seconds": round(wall, 1),
         "load_avg_1m": round(os.getloadavg()[0], 2),
@@ -593,7 +598,19 @@ def summary(name: str, runs: list[dict[str, object]]) -> dict[str, object]:
         "worst_client_pct_median_min": [round(float(np.median(pct)), 3), min(pct)],
         "busy_poll": runs[0]["busy_poll"], "pin_daemon": runs[0]["pin_daemon"], "daemon_nice": runs[0]["daemon_nice"],
         "stale_after_ms": runs[0]["stale_after_ms"], "busy_poll_above_hz": runs[0]["busy_poll_above_hz"],
+        "cpu_latency_us": runs[0]["cpu_latency_us"],
     }
+
+
+def _cpu_latency_in_force() -> int | None:
+    """The machine's CPU latency request in force while measuring (µs), None where it cannot be read."""
+    sys.path.insert(0, str(ROOT))
+    from vststream.cpu_latency import latency_in_force
+
+    try:
+        return latency_in_force()
+    except OSError:
+        return None
 
 
 def main() -> int:
@@ -627,6 +644,9 @@ def main() -> int:
     ap.add_argument("--busy-poll-above-hz", type=float, default=None, metavar="HZ",
                     help="pipeline.busy_poll_above_hz of the daemon (default: the daemon's, 500; 0: the event "
                          "loop idles between frames at any rate unless --busy-poll)")
+    ap.add_argument("--cpu-latency-us", type=int, default=None, metavar="US",
+                    help="pipeline.cpu_latency_us of the daemon (0: idle CPUs poll instead of halting; needs write "
+                         "access to /dev/cpu_dma_latency; default: off)")
     ap.add_argument("--queue-frames", type=int, default=2, help="pipeline.queue_frames of the daemon")
     ap.add_argument("--stale-after-ms", type=float, default=None,
                     help="pipeline.stale_after_ms of the daemon (default: the daemon's, 20)")

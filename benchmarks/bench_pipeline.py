@@ -5,6 +5,7 @@
     python benchmarks/bench_pipeline.py --subjects 1 --gap-ms 3.5 --gap sleep   # paced: idle 3.5 ms before each frame
     python benchmarks/bench_pipeline.py --subjects 1 --gap-ms 3.5 --gap spin    # the same gap, busy-waited
     python benchmarks/bench_pipeline.py --subjects 1 --gap-ms 3.5 --gap sleep-spin --spin-ms 0.5   # its last 0.5 ms spun
+    python benchmarks/bench_pipeline.py --subjects 1 --gap-ms 3.5 --gap sleep --cpu-latency-us 0   # idle CPUs poll
     python benchmarks/bench_pipeline.py --subjects 1 --rate 1000 --labeler-rate 240   # 1 000 Hz, labeler told 240
 
 Frames come from the simulator's target scenario (1 mm noise, 10 % bursty occlusion, 5 ghosts per
@@ -20,6 +21,9 @@ machine the wall figures carry other processes' load; the CPU figures are what o
 (``--gap spin``, as with ``pipeline.busy_poll``) that long. Comparing the two shows what idling
 between frames costs on this machine (docs/latency.md). ``--gap sleep-spin`` sleeps and then
 busy-waits the last ``--spin-ms`` of the gap, as a loop that woke just before each frame would.
+``--cpu-latency-us`` holds a CPU latency request while timing, as ``pipeline.cpu_latency_us`` does
+in the daemon (0: the kernel's idle loop polls instead of halting; needs write access to
+/dev/cpu_dma_latency).
 
 ``--rate`` simulates another capture rate; ``--labeler-rate`` gives the labeler a rate of its own
 (default: the simulation's; ``follow``: measured from the frames, as the daemon does).
@@ -42,6 +46,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from vststream.cpu_latency import CpuLatencyRequest, latency_in_force
 from vststream.daemon import freeze_gc, unfreeze_gc
 from vststream.kinematics import compile as compile_model
 from vststream.labeling.processor import FrameProcessor
@@ -132,11 +137,22 @@ def main() -> int:
                     help="the labeler's rate: Hz, or 'follow' (measured from the frames, as the daemon does)")
     ap.add_argument("--gc", choices=["daemon", "default"], default="daemon",
                     help="garbage-collector settings while timing: the daemon's (freeze_gc) or Python's own")
+    ap.add_argument("--cpu-latency-us", type=int, default=None, metavar="US",
+                    help="hold a CPU latency request while timing (pipeline.cpu_latency_us; 0: idle CPUs poll)")
     args = ap.parse_args()
+    request = None
+    if args.cpu_latency_us is not None:
+        request = CpuLatencyRequest(args.cpu_latency_us)
+        try:
+            request.open()
+        except OSError as e:
+            print(f"--cpu-latency-us: {e.strerror}", file=sys.stderr)
+            return 2
     print(f"cpu count {os.cpu_count()}, load average {os.getloadavg()[0]:.2f}, frames {args.frames} x {args.repeats} repeats"
           + (f", {args.gap_ms} ms {args.gap} before each frame" if args.gap_ms > 0 else ", back to back")
           + (f" (the last {args.spin_ms} ms spun)" if args.gap == "sleep-spin" else "")
-          + f", {args.rate:g} Hz, labeler at {args.labeler_rate or args.rate}, gc {args.gc}")
+          + f", {args.rate:g} Hz, labeler at {args.labeler_rate or args.rate}, gc {args.gc}"
+          + (f", CPU latency in force {latency_in_force()} us" if request is not None else ""))
     print("wall = elapsed time (includes other processes on a shared machine); cpu = this thread's CPU time")
     print("subjects markers | frames/s wall | frames/s cpu | process() wall p50/p99 us | cpu p50/p99 us"
           " | label p50/p99 us | solve p50/p99 us | tracking")
@@ -147,6 +163,8 @@ def main() -> int:
               f" | {r['wall_p50']:7.0f} / {r['wall_p99']:6.0f} | {r['cpu_p50']:6.0f} / {r['cpu_p99']:6.0f}"
               f" | {r['label_p50']:6.0f} / {r['label_p99']:6.0f} | {r['solve_p50']:6.0f} / {r['solve_p99']:6.0f}"
               f" | {int(r['tracking'])}/{int(r['subjects'])}")
+    if request is not None:
+        request.close()
     return 0
 
 

@@ -16,6 +16,7 @@ LAYER_OF = {
     "sources": 3, "publishers": 3,
     "pipeline": 4,
     "cli": 5, "commands": 5, "daemon": 5, "config": 5, "logs": 5, "client": 5, "__main__": 5,
+    "cpu_latency": 5,
 }
 
 

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from vststream.cpu_latency import MAX_US as CPU_LATENCY_MAX_US
 from vststream.errors import ConfigError, SourceError, VstStreamError
 from vststream.sources.base import SourceUrl
 
@@ -130,6 +131,12 @@ SCHEMA: dict[str, dict[str, Key]] = {
                                   "while frames arrive at this rate or faster (Hz): at 1 kHz the daemon is "
                                   "most of a core busy anyway and idle gaps cost it the most; 0 = only "
                                   "with busy_poll", _non_negative),
+        "cpu_latency_us": Key(int, -1, "hold a Linux CPU latency request (/dev/cpu_dma_latency, needs root or a "
+                              "udev rule) while the daemon runs: idle CPUs wake within this many µs; 0 = "
+                              "they poll instead of halting, so frames run nearly as fast as with busy_poll "
+                              "while the daemon sleeps (the whole machine stays awake: more power); "
+                              "-1 = off (docs/latency.md)",
+                              lambda v: None if -1 <= v <= CPU_LATENCY_MAX_US else f"must be -1 (off) or 0 to {CPU_LATENCY_MAX_US}"),
     },
     "calibration": {
         "seconds": Key((int, float), 0, "calibrate every subject from this many seconds of live input at start "

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from vststream.config import Config, parse_host_port
+from vststream.cpu_latency import CpuLatencyRequest
 from vststream.errors import VstStreamError
 from vststream.frames import PoseFrame
 from vststream.kinematics.tree import Skeleton
@@ -265,6 +266,7 @@ class Daemon:
         self._skeletons: dict[str, Skeleton] = {}
         self._calibration_tap: _CalibrationTap | None = None
         self._gc_restore: tuple[Callable[[str, dict[str, int]], None], tuple[int, int, int]] | None = None
+        self._cpu_latency: CpuLatencyRequest | None = None
 
     # -- health ----------------------------------------------------------------------------
 
@@ -411,6 +413,7 @@ class Daemon:
                 p.set_topology(topo)
             await pipeline.open_sources()
             self._tune_gc()
+            self._request_cpu_latency()
             self._announce(subjects)
             async with asyncio.TaskGroup() as tg:
                 tasks = pipeline.start(tg)
@@ -437,6 +440,9 @@ class Daemon:
                     t.cancel()
         finally:
             self._untune_gc()
+            if self._cpu_latency is not None:
+                self._cpu_latency.close()
+                self._cpu_latency = None
             if self.pipeline is not None:
                 await pipeline.close_sources()
                 pipeline.shutdown_executors()
@@ -525,6 +531,23 @@ class Daemon:
         with contextlib.suppress(ValueError):
             gc.callbacks.remove(cb)
         unfreeze_gc(threshold)
+
+    def _request_cpu_latency(self) -> None:
+        """``pipeline.cpu_latency_us`` ≥ 0: hold a CPU latency request while the daemon runs
+        (``vststream.cpu_latency``). One that cannot be placed is a warning: the daemon runs
+        without it."""
+        us = int(self.cfg.get("pipeline", "cpu_latency_us"))
+        if us < 0:
+            return
+        req = CpuLatencyRequest(us)
+        try:
+            req.open()
+        except OSError as e:
+            log.warning("pipeline.cpu_latency_us = %d: %s; running without it (docs/latency.md)", us, e.strerror or e)
+            return
+        self._cpu_latency = req
+        log.info("holding a CPU latency request of %d µs (%s) while running%s", us, req.device,
+                 ": idle CPUs poll instead of halting" if us == 0 else "")
 
     async def _loop_lag_probe(self) -> None:
         """How late the event loop wakes a 10 ms timer: the cost of everything else sharing the loop."""

@@ -452,6 +452,28 @@ def test_busy_poll_streams_and_stops() -> None:
     assert "busy polling between frames" in out
 
 
+@pytest.mark.skipif(not os.access("/dev/cpu_dma_latency", os.W_OK),
+                    reason="needs write access to /dev/cpu_dma_latency (Linux, root or a udev rule)")
+def test_cpu_latency_request_is_held_while_serving_and_dropped_at_exit() -> None:
+    """``pipeline.cpu_latency_us = 0``: the machine's CPU latency in force is 0 µs while the daemon
+    streams, and back to what it was once SIGTERM has stopped it."""
+    from vststream.cpu_latency import latency_in_force
+
+    before = latency_in_force()
+    d = DaemonProcess("--log-level", "info", env={"VSTSTREAM_PIPELINE_CPU_LATENCY_US": "0"})
+    try:
+        d.wait_listening(timeout_s=120.0)
+        got = asyncio.run(asyncio.wait_for(frames_from(d.url, 10), 60))
+        during = latency_in_force()
+    finally:
+        code, out = d.stop()
+    assert code == 0, out
+    assert len(got) == 10
+    assert during == 0
+    assert "holding a CPU latency request of 0 µs" in out
+    assert latency_in_force() == before
+
+
 def test_the_labeler_follows_the_stream_rate() -> None:
     """A UDP source says nothing of its rate: the daemon measures it from the frames' capture times
     and converts the labeler's gates and times with it (120 Hz here, not the 240 Hz default)."""

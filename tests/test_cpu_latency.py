@@ -69,7 +69,7 @@ def test_the_daemon_warns_and_runs_on_when_the_request_cannot_be_placed(
                and "running without it" in r.getMessage() for r in caplog.records)
 
 
-def test_the_daemon_places_no_request_by_default(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_daemon_places_a_request_only_when_configured(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # a plain file takes any write: a request placed by mistake would show in it
     stand_in = tmp_path / "cpu_dma_latency"
     stand_in.write_bytes(b"")

@@ -1,8 +1,9 @@
 """A Linux PM QoS CPU latency request: the CPUs may take at most N µs to wake from idle.
 
 A daemon that sleeps between frames runs each frame on a CPU that idled: on the 2-core VMs these
-figures come from, label + solve of a 240 Hz stream takes 1.4-1.8x the CPU time of frames run
-back to back (docs/latency.md, "An idle CPU is a slow CPU"). ``pipeline.busy_poll`` keeps the
+figures come from, label + solve of a 240 Hz stream took 1.6-1.8x (an Intel VM, 2026-12-23) and
+2.4x (an AMD VM, 2026-12-24) the CPU time of frames run back to back (docs/latency.md, "An idle
+CPU is a slow CPU"). ``pipeline.busy_poll`` keeps the
 daemon's own thread spinning, which costs a core and competes with every other process. A CPU
 latency request of 0 µs makes the kernel's idle loop poll instead of halting: the daemon still
 sleeps, any runnable process gets the CPU at once, and the frames run almost as fast as with a

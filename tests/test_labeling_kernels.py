@@ -173,8 +173,8 @@ def test_prior_dev2_matches_the_numpy_wrap_and_sum() -> None:
     """``chains.prior_cost``'s sum was ``np.sum(dev * dev / var)`` with dev = np.angle(np.exp(1j·x)):
     the kernel gives it, turns past ±π and many turns included. Bit for bit with the wrap computed
     by the C library's atan2(sin x, cos x), which the kernel calls, in numpy's pairwise order. numpy's
-    own sin and cos are SIMD routines on CPUs with AVX-512 and differ from the C library's by an ulp
-    now and then (3 of these 36 sums on an AMD EPYC VM): within 1e-14 of those."""
+    own wrap differs from the C library's by an ulp now and then on some CPUs (3 of these 36 sums on
+    an AMD EPYC VM with AVX-512, where numpy has SIMD sin and cos): within 1e-14 of those."""
     rng = np.random.default_rng(12)
     for n in [1, 2, 3, 7, 8, 9, 15, 16, 17, 40, 129, 300]:
         for scale in (0.5, 3.0, 40.0):

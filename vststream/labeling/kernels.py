@@ -220,7 +220,7 @@ def nb_prior_dev2(q: FloatArray, idx: IntArray, mean: FloatArray, var: FloatArra
     """Σ dev² / var over the DOFs idx, dev = q[idx] − mean wrapped to (−π, π] (as
     ``np.angle(np.exp(1j · x))``: atan2(sin x, cos x)), summed in numpy's pairwise order:
     ``chains.prior_cost``'s sum. Bit for bit with the C library's atan2, sin and cos; numpy's
-    SIMD sin and cos (CPUs with AVX-512) can differ from those by an ulp."""
+    wrap can differ from those by an ulp (seen on an AMD EPYC VM with AVX-512)."""
     n = idx.shape[0]
     t = np.empty(n)
     for i in range(n):

@@ -604,7 +604,8 @@ def summary(name: str, runs: list[dict[str, object]]) -> dict[str, object]:
 
 def _cpu_latency_in_force() -> int | None:
     """The machine's CPU latency request in force while measuring (µs), None where it cannot be read."""
-    sys.path.insert(0, str(ROOT))
+    if str(ROOT) not in sys.path:  # the client process never imports the package: only here
+        sys.path.insert(0, str(ROOT))
     from vststream.cpu_latency import latency_in_force
 
     try:

@@ -23,6 +23,8 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 
 from tests.e2e.helpers import ROOT, DaemonProcess, free_port
 from vststream.client import Client
+from vststream.cpu_latency import DEVICE as CPU_LATENCY_DEVICE
+from vststream.cpu_latency import latency_in_force
 from vststream.wire import recording, vstm
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(180)]
@@ -452,13 +454,11 @@ def test_busy_poll_streams_and_stops() -> None:
     assert "busy polling between frames" in out
 
 
-@pytest.mark.skipif(not os.access("/dev/cpu_dma_latency", os.W_OK),
-                    reason="needs write access to /dev/cpu_dma_latency (Linux, root or a udev rule)")
+@pytest.mark.skipif(not os.access(CPU_LATENCY_DEVICE, os.W_OK),
+                    reason=f"needs write access to {CPU_LATENCY_DEVICE} (Linux, root or a udev rule)")
 def test_cpu_latency_request_is_held_while_serving_and_dropped_at_exit() -> None:
     """``pipeline.cpu_latency_us = 0``: the machine's CPU latency in force is 0 µs while the daemon
     streams, and back to what it was once SIGTERM has stopped it."""
-    from vststream.cpu_latency import latency_in_force
-
     before = latency_in_force()
     d = DaemonProcess("--log-level", "info", env={"VSTSTREAM_PIPELINE_CPU_LATENCY_US": "0"})
     try:

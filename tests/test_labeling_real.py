@@ -131,6 +131,43 @@ def test_a_hidden_pelvis_is_carried_along_by_the_legs() -> None:
 
 
 @pytest.mark.timeout(120)
+def test_a_lost_pelvis_is_found_by_its_rigid_cluster_far_from_where_the_fit_held_it() -> None:
+    """59993_Frame_SM walking under 30 % occlusion (seed 0): its four pelvis markers are hidden
+    with most of the left leg, and the fit, with the pelvis placed only by the right leg (the
+    thorax and head are Free-jointed), leaves it 70-140 mm from the true one. When its markers come
+    back (frame 519) no gate and no segment search (60 mm) reached them: they stayed unlabeled for
+    25 frames, were hidden again, and the subject was labeled 45-75 % for 3 s. A Free root with
+    three or more markers, none labeled, is now searched as a rigid cluster within
+    ``free_cluster_reach_mm`` of its prediction, as the Free children (thorax, head) are
+    (``Labeler._search_free_children``): found on the frame it is seen again."""
+    import numpy as np
+
+    from vststream.labeling.processor import FrameProcessor
+    from vststream.labeling.score import wanted_points
+    from vststream.sim import Simulator, preset
+    from vststream.sim.models import load_model
+
+    name, skel = load_model(str(shared_data("vst/cadop-pyCGM/59993_Frame_SM.vsk")))[0]
+    sim = Simulator(skel, preset("stress-occlusion", frames=560, seed=0))
+    proc = FrameProcessor([(name, skel)], rate_hz=240.0)
+    pelvis = np.flatnonzero(skel.marker_segment == skel.segment_names.index("Pelvis"))
+    hidden = []
+    wrong = []
+    for i in range(560):
+        f = sim.frame(i)
+        pf = proc.process(f.to_marker_frame())
+        truth = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)
+        if 512 <= i < 519:
+            hidden.append(bool((truth[pelvis] < 0).all()))
+        if i == 518:  # the published pelvis, held, is outside the segment search's reach
+            off = float(np.linalg.norm(pf.subjects[0].seg2world_t[0] - f.subjects[0].seg2world_t[0]))
+        if i >= 520:
+            wrong += [(i, skel.marker_names[m]) for m in pelvis if truth[m] >= 0 and proc.last_labels[0][m] != truth[m]]
+    assert all(hidden) and off > 60.0, off  # the episode is there (a change of the simulator shows)
+    assert wrong == []
+
+
+@pytest.mark.timeout(120)
 def test_a_shank_seen_again_by_one_marker_finds_its_other_markers() -> None:
     """Sample_SM walking (seed 2): the left foot and shank markers are hidden, then the foot's and
     LANK come back while LTIB stays hidden (frames 2075-2092), then LTIB comes back. Its Ball knee

@@ -10,6 +10,7 @@ wrists (a finger marker on a wrist marker's point, two wrist markers swapped) on
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -173,11 +174,17 @@ def test_a_subject_stuck_in_a_partial_labeling_boots_again(real_robo: Skeleton) 
     state with its pelvis unlabeled too: the stuck rule boots it again (frame 759), 5 frames before
     the root rule would have (``root_reinits``, frame 764 with the stuck rule off), and every marker
     is right from then on. So the labels here do not depend on the stuck rule; its firing does.
-    It runs with the gap handling of before (``OLD_GAPS``), which got the stream there."""
-    proc, bad = _dropped_stream(real_robo, seed=38, until=1600, scored_from=1100, config=OLD_GAPS)
+    It runs with the gap handling of before (``OLD_GAPS``), which got the stream there, and without
+    the search for a lost pelvis as a rigid cluster (``root_cluster_search``): with it the pelvis
+    is found before the subject is stuck, and the stream is labeled right with no boot at all."""
+    proc, bad = _dropped_stream(real_robo, seed=38, until=1600, scored_from=1100,
+                                config=dataclasses.replace(OLD_GAPS, root_cluster_search=False))
     assert proc.stats["stuck_reinits"] >= 1 and proc.stats["root_reinits"] == 0
     assert bad == {}, bad
     assert proc.stats["errors"] == 0
+    proc, bad = _dropped_stream(real_robo, seed=38, until=1600, scored_from=1100, config=OLD_GAPS)
+    assert bad == {}, bad
+    assert proc.stats["stuck_reinits"] + proc.stats["root_reinits"] + proc.stats["reinits"] == 0
 
 
 def test_a_wrist_pair_found_in_doubt_of_its_order_is_labeled_right(real_robo: Skeleton) -> None:
@@ -211,11 +218,16 @@ def test_a_subject_fitted_turned_round_on_its_legs_boots_again(real_robo: Skelet
     left for right. About two thirds of the markers stayed labeled, every residual under its limit,
     and it held to the end of the take. No body turns a joint that far: a fit that turns one more
     than ``pose_reinit_deg`` (160°) for ``pose_reinit_s`` now boots the subject again (frame 690),
-    and 0.5 s later every marker is right. With the gap handling of before (``OLD_GAPS``)."""
-    proc, bad = _dropped_stream(real_robo, seed=0, until=1000, scored_from=820, config=OLD_GAPS)
+    and 0.5 s later every marker is right. With the gap handling of before (``OLD_GAPS``) and
+    without ``root_cluster_search``: with it the stream does not get there (every marker right,
+    one boot fewer, no pose rule)."""
+    proc, bad = _dropped_stream(real_robo, seed=0, until=1000, scored_from=820,
+                                config=dataclasses.replace(OLD_GAPS, root_cluster_search=False))
     assert bad == {}, bad
     assert proc.stats["pose_reinits"] >= 1
     assert proc.stats["errors"] == 0
+    proc, bad = _dropped_stream(real_robo, seed=0, until=1000, scored_from=820, config=OLD_GAPS)
+    assert bad == {}, bad
 
 
 def test_a_daemon_that_drops_the_frames_of_every_boot_tracks_the_subject_again(real_robo: Skeleton) -> None:

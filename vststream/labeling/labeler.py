@@ -170,6 +170,13 @@ class LabelerConfig:
     #: lost Free-jointed children: rigid-cluster tolerance (mm) and how far from the prediction (mean, mm).
     free_cluster_tol_mm: float = 30.0
     free_cluster_reach_mm: float = 250.0
+    #: ... and so is a Free root (a PiG pelvis) with >= 3 markers, none of them labeled. Under a
+    #: Free-jointed thorax it is placed only by the legs while its markers are hidden, and the fit
+    #: can leave it 70-140 mm off, beyond every gate and the segment search: 59993_Frame_SM under
+    #: 30 % occlusion (seed 0) then had its pelvis in view and unlabeled for 25 frames at a time,
+    #: and the subject 45-75 % labeled for 3 s (88.5 % correct over the take, 99.3 % with this).
+    #: Only the lost case: an audit adding markers to a partly labeled pelvis took ghosts.
+    root_cluster_search: bool = True
     #: a labeled Free-jointed child turned more than free_flip_deg from its neutral orientation
     #: relative to its parent (a head labeled back to front) is re-matched every free_flip_every
     #: frames (staggered); a rigid labeling within free_flip_accept_deg of neutral replaces it.
@@ -332,6 +339,7 @@ class _Track:
     rms_ema: float = 0.0  # running fit RMS of the subject (mm)
     free_children: list[tuple[int, IntArray]] = field(default_factory=list)  # Free non-root segments, >= 3 markers
     free_rel0_R: list[FloatArray] = field(default_factory=list)  # their neutral child-to-parent rotations
+    root_clusters: list[IntArray] = field(default_factory=list)  # the markers of Free roots with >= 3 of them
     pair_a: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # marker pairs on one rigid body
     pair_b: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     pair_d: FloatArray = field(default_factory=lambda: np.zeros(0))  # their model distance (mm)
@@ -548,6 +556,8 @@ class Labeler:
             for s in range(skel.n_segments)
             if int(skel.parent[s]) >= 0 and int(skel.joint_type[s]) == 6 and int((skel.marker_segment == s).sum()) >= 3
         ]
+        root_clusters = [m for m in (np.flatnonzero(skel.marker_segment == r).astype(np.int64) for r in free_roots(skel))
+                         if m.size >= 3]
         ref_poses = forward(skel, skel.zero_state())
         ref_R = ref_poses.seg2world_R[0]
         free_rel0_R = [ref_R[int(skel.parent[c])].T @ ref_R[c] for c, _ in free_children]
@@ -565,6 +575,7 @@ class Labeler:
             name=name,
             free_children=free_children,
             free_rel0_R=free_rel0_R,
+            root_clusters=root_clusters,
             pair_a=pair_a,
             pair_b=pair_b,
             pair_d=pair_d,
@@ -798,7 +809,7 @@ class Labeler:
                 nb_claim(labels[i], taken, _NO_INDICES)
             for i in tracked:
                 before = labels[i].copy()
-                if self.tracks[i].free_children:
+                if self.tracks[i].free_children or self.tracks[i].root_clusters:
                     self._search_free_children(self.tracks[i], labels[i], fits1[i], points, taken)
                     if self._check_free_flips(self.tracks[i], labels[i], fits1[i], points, taken):
                         flipped.add(i)
@@ -952,15 +963,18 @@ class Labeler:
 
     def _search_free_children(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray, taken: BoolArray) -> None:
         """A lost Free-jointed child (pyCGM's Thorax, Head: no fixed joint centre) is found by a
-        rigid-cluster match of its markers near where the chain predicts it."""
+        rigid-cluster match of its markers near where the chain predicts it; so is a lost Free
+        root (``LabelerConfig.root_cluster_search``), which is not audited."""
         cfg = self.config
         model = np.asarray(fit.model_markers, dtype=np.float64)
-        for g, (_, sm) in enumerate(t.free_children):
+        n_children = len(t.free_children)
+        roots = t.root_clusters if cfg.root_cluster_search else []
+        for g, sm in enumerate([sm for _, sm in t.free_children] + roots):
             had = lab[sm].copy()
             n_had = int((had >= 0).sum())
             lost = n_had == 0 and int(t.miss[sm].min()) >= cfg.reacq_after_frames
             eager = self._frame_index < t.eager_until
-            audit = 0 < n_had < sm.size and (eager or (self._frame_index + g) % max(cfg.audit_frames, 1) == 0)
+            audit = g < n_children and 0 < n_had < sm.size and (eager or (self._frame_index + g) % max(cfg.audit_frames, 1) == 0)
             if not (lost and (eager or (self._frame_index + g) % max(cfg.long_lost_every, 1) == 0)) and not audit:
                 continue
             avail = ~taken

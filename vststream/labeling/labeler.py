@@ -175,7 +175,8 @@ class LabelerConfig:
     #: can leave it 70-140 mm off, beyond every gate and the segment search: 59993_Frame_SM under
     #: 30 % occlusion (seed 0) then had its pelvis in view and unlabeled for 25 frames at a time,
     #: and the subject 45-75 % labeled for 3 s (88.5 % correct over the take, 99.3 % with this).
-    #: Only the lost case: an audit adding markers to a partly labeled pelvis took ghosts.
+    #: Only the lost case: an audit adding markers to a partly labeled pelvis (RoboSM, seed 1)
+    #: took the right points, and then the thorax and arms went unlabeled for 800 frames.
     root_cluster_search: bool = True
     #: a labeled Free-jointed child turned more than free_flip_deg from its neutral orientation
     #: relative to its parent (a head labeled back to front) is re-matched every free_flip_every

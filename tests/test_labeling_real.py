@@ -167,6 +167,74 @@ def test_a_lost_pelvis_is_found_by_its_rigid_cluster_far_from_where_the_fit_held
     assert wrong == []
 
 
+def test_moving_a_free_root_leaves_its_free_children_and_turns_its_thighs_as_they_were() -> None:
+    """``boot.move_free_root`` on RoboSM: the pelvis moves by the transform; the Free-jointed
+    thorax and head (and what hangs on them) stay where they are in the world; the Ball-jointed
+    thighs keep their world orientation (the legs move with the hip centres, unturned)."""
+    import numpy as np
+
+    from vststream.geometry.rotations import helical_to_matrix
+    from vststream.kinematics.forward import forward
+    from vststream.labeling.boot import move_free_root
+    from vststream.sim.models import load_model
+
+    skel = load_model(str(shared_data("vst/cadop-pyCGM/RoboSM.vsk")))[0][1]
+    rng = np.random.default_rng(0)
+    q = skel.zero_state() + rng.normal(0.0, 0.2, skel.n_dof)
+    q[skel.dof_locked] = skel.dof_lock_value[skel.dof_locked]
+    rot = helical_to_matrix(np.array([0.3, -0.5, 1.2]))
+    trans = np.array([120.0, -40.0, 15.0])
+    before = forward(skel, q)
+    after = forward(skel, move_free_root(skel, q, 0, rot, trans))
+    r0, t0 = before.seg2world_R[0], before.seg2world_t[0]
+    r1, t1 = after.seg2world_R[0], after.seg2world_t[0]
+    np.testing.assert_allclose(r1[0], rot @ r0[0], atol=1e-12)
+    np.testing.assert_allclose(t1[0], rot @ t0[0] + trans, atol=1e-9)
+    upper = [s for s, n in enumerate(skel.segment_names) if n in ("Head", "Thorax", "LeftHand", "RightRadius")]
+    np.testing.assert_allclose(r1[upper], r0[upper], atol=1e-12)
+    np.testing.assert_allclose(t1[upper], t0[upper], atol=1e-9)
+    legs = [s for s, n in enumerate(skel.segment_names) if n.endswith(("Femur", "Tibia", "Foot"))]
+    np.testing.assert_allclose(r1[legs], r0[legs], atol=1e-12)
+    assert np.linalg.norm(t1[legs] - t0[legs], axis=1).min() > 50.0  # carried with the hips
+
+
+@pytest.mark.timeout(120)
+def test_a_pelvis_held_by_one_label_is_labeled_whole_and_leaves_the_thorax_where_it_is() -> None:
+    """RoboSM walking under 30 % occlusion (seed 1): round 1 labels LASI and a wrong RASI (frame
+    1 955); the fit rejects RASI and LASI alone turns the pelvis about itself, its other three
+    markers 190-300 mm off and in view. A lost pelvis is searched, a partly labeled one was not:
+    it stayed so for 500 frames. A Free root held by one label is now audited as a Free child is
+    (markers added to the one it has), and fit 2 starts from the pelvis moved onto its points with
+    the Free thorax left where it is (``boot.move_free_root``): carried with the pelvis, the
+    thorax's markers were 190-440 mm off and the upper body was lost for 800 frames."""
+    import numpy as np
+
+    from vststream.labeling.processor import FrameProcessor
+    from vststream.labeling.score import wanted_points
+    from vststream.sim import Simulator, preset
+    from vststream.sim.models import load_model
+
+    name, skel = load_model(str(shared_data("vst/cadop-pyCGM/RoboSM.vsk")))[0]
+    sim = Simulator(skel, preset("stress-occlusion", frames=2010, seed=1))
+    proc = FrameProcessor([(name, skel)], rate_hz=240.0)
+    seg = skel.marker_segment
+    pelvis = np.flatnonzero(seg == skel.segment_names.index("Pelvis"))
+    upper = np.flatnonzero(np.isin(seg, [skel.segment_names.index(n) for n in ("Thorax", "Head")]))
+    lone = []
+    wrong = []
+    for i in range(2010):
+        f = sim.frame(i)
+        proc.process(f.to_marker_frame())
+        truth = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)
+        lab = proc.last_labels[0]
+        if 1957 <= i < 1963:
+            lone.append(int((lab[pelvis] >= 0).sum()) == 1 and int((truth[pelvis] >= 0).sum()) == 4)
+        if i >= 1968:
+            wrong += [(i, skel.marker_names[m]) for m in (*pelvis, *upper) if truth[m] >= 0 and lab[m] != truth[m]]
+    assert all(lone)  # the episode is there (a change of the simulator shows)
+    assert wrong == []
+
+
 @pytest.mark.timeout(120)
 def test_a_shank_seen_again_by_one_marker_finds_its_other_markers() -> None:
     """Sample_SM walking (seed 2): the left foot and shank markers are hidden, then the foot's and

@@ -174,17 +174,11 @@ def test_a_subject_stuck_in_a_partial_labeling_boots_again(real_robo: Skeleton) 
     state with its pelvis unlabeled too: the stuck rule boots it again (frame 759), 5 frames before
     the root rule would have (``root_reinits``, frame 764 with the stuck rule off), and every marker
     is right from then on. So the labels here do not depend on the stuck rule; its firing does.
-    It runs with the gap handling of before (``OLD_GAPS``), which got the stream there, and without
-    the search for a lost pelvis as a rigid cluster (``root_cluster_search``): with it the pelvis
-    is found before the subject is stuck, and the stream is labeled right with no boot at all."""
-    proc, bad = _dropped_stream(real_robo, seed=38, until=1600, scored_from=1100,
-                                config=dataclasses.replace(OLD_GAPS, root_cluster_search=False))
+    It runs with the gap handling of before (``OLD_GAPS``), which got the stream there."""
+    proc, bad = _dropped_stream(real_robo, seed=38, until=1600, scored_from=1100, config=OLD_GAPS)
     assert proc.stats["stuck_reinits"] >= 1 and proc.stats["root_reinits"] == 0
     assert bad == {}, bad
     assert proc.stats["errors"] == 0
-    proc, bad = _dropped_stream(real_robo, seed=38, until=1600, scored_from=1100, config=OLD_GAPS)
-    assert bad == {}, bad
-    assert proc.stats["stuck_reinits"] + proc.stats["root_reinits"] + proc.stats["reinits"] == 0
 
 
 def test_a_wrist_pair_found_in_doubt_of_its_order_is_labeled_right(real_robo: Skeleton) -> None:

@@ -112,15 +112,52 @@ def move_root(skel: Skeleton, q_ref: FloatArray, rot: FloatArray, trans: FloatAr
     q = q_ref.copy()
     for r in free_roots(skel):
         d0 = int(skel.dof_start[r])
-        pre_r = skel.pre_R[r]
-        pre_t = skel.pre_t[r]
-        rj = helical_to_matrix(q_ref[d0 : d0 + 3])
-        tj = q_ref[d0 + 3 : d0 + 6]
-        new_r = pre_r.T @ rot @ pre_r @ rj
-        new_t = pre_r.T @ (rot @ (pre_r @ tj + pre_t) + trans - pre_t)
-        q[d0 : d0 + 3] = matrix_to_helical(new_r)
-        q[d0 + 3 : d0 + 6] = new_t
+        q[d0 : d0 + 6] = move_root_only(skel, q_ref, r, rot, trans)[d0 : d0 + 6]
     q[skel.dof_locked] = skel.dof_lock_value[skel.dof_locked]
+    return q
+
+
+def move_free_root(skel: Skeleton, q_ref: FloatArray, root: int, rot: FloatArray, trans: FloatArray) -> FloatArray:
+    """``q_ref`` with the Free root ``root`` moved rigidly by the world transform (rot, trans), its
+    Free-jointed children (pyCGM's Thorax, Head) left where they are in the world and its
+    Ball-jointed ones (the hips) turned as they were in the world.
+
+    A child's state is relative to its parent: moved with the root alone, a thorax would be carried
+    as far as the pelvis is moved, and a turn of the pelvis would swing the legs with it."""
+    q = move_root_only(skel, q_ref, root, rot, trans)
+    kids = [c for c in range(skel.n_segments)
+            if int(skel.parent[c]) == root and int(skel.joint_type[c]) in (JointType.FREE, JointType.BALL)]
+    if not kids:
+        return q
+    p0 = forward(skel, q_ref)
+    r0 = p0.seg2world_R[0][root]
+    t0 = p0.seg2world_t[0][root]
+    r1 = rot @ r0
+    t1 = rot @ t0 + trans
+    for c in kids:
+        d0 = int(skel.dof_start[c])
+        # the child's moved joint frame in the world (jacobian.nb_forward), kept
+        jr = r0 @ skel.pre_R[c]
+        jr1 = r1 @ skel.pre_R[c]
+        q[d0 : d0 + 3] = matrix_to_helical(jr1.T @ jr @ helical_to_matrix(q_ref[d0 : d0 + 3]))
+        if int(skel.joint_type[c]) == JointType.FREE:
+            o = t0 + r0 @ skel.pre_t[c] + jr @ q_ref[d0 + 3 : d0 + 6]
+            q[d0 + 3 : d0 + 6] = jr1.T @ (o - t1 - r1 @ skel.pre_t[c])
+    q[skel.dof_locked] = skel.dof_lock_value[skel.dof_locked]
+    return q
+
+
+def move_root_only(skel: Skeleton, q_ref: FloatArray, root: int, rot: FloatArray, trans: FloatArray) -> FloatArray:
+    """``q_ref`` with the one Free root ``root`` moved rigidly by the world transform (rot, trans)
+    (its children, whatever their joints, move with it)."""
+    q = q_ref.copy()
+    d0 = int(skel.dof_start[root])
+    pre_r = skel.pre_R[root]
+    pre_t = skel.pre_t[root]
+    rj = helical_to_matrix(q_ref[d0 : d0 + 3])
+    tj = q_ref[d0 + 3 : d0 + 6]
+    q[d0 : d0 + 3] = matrix_to_helical(pre_r.T @ rot @ pre_r @ rj)
+    q[d0 + 3 : d0 + 6] = pre_r.T @ (rot @ (pre_r @ tj + pre_t) + trans - pre_t)
     return q
 
 

@@ -64,7 +64,15 @@ import numpy.typing as npt
 
 from vststream.kinematics.tree import JointType, Skeleton
 from vststream.labeling.assign import CHI2_3_999, assign
-from vststream.labeling.boot import BootConfig, SolverLike, boot, free_root, free_roots, warm_boot
+from vststream.labeling.boot import (
+    BootConfig,
+    SolverLike,
+    boot,
+    free_root,
+    free_roots,
+    move_free_root,
+    warm_boot,
+)
 from vststream.labeling.chains import (
     ChainConfig,
     group_parents,
@@ -170,13 +178,15 @@ class LabelerConfig:
     #: lost Free-jointed children: rigid-cluster tolerance (mm) and how far from the prediction (mean, mm).
     free_cluster_tol_mm: float = 30.0
     free_cluster_reach_mm: float = 250.0
-    #: ... and so is a Free root (a PiG pelvis) with >= 3 markers, none of them labeled. Under a
-    #: Free-jointed thorax it is placed only by the legs while its markers are hidden, and the fit
-    #: can leave it 70-140 mm off, beyond every gate and the segment search: 59993_Frame_SM under
-    #: 30 % occlusion (seed 0) then had its pelvis in view and unlabeled for 25 frames at a time,
-    #: and the subject 45-75 % labeled for 3 s (88.5 % correct over the take, 99.3 % with this).
-    #: Only the lost case: an audit adding markers to a partly labeled pelvis (RoboSM, seed 1)
-    #: took the right points, and then the thorax and arms went unlabeled for 800 frames.
+    #: ... and so is a Free root (a PiG pelvis) with >= 3 markers, when none is labeled or one label
+    #: alone holds it (audited then). Under a Free-jointed thorax it is placed only by the legs while
+    #: its markers are hidden, and the fit can leave it 70-140 mm off, beyond every gate and the segment
+    #: search: 59993_Frame_SM under 30 % occlusion (seed 0) then had its pelvis in view and
+    #: unlabeled for 25 frames at a time, and the subject 45-75 % labeled for 3 s (88.5 % correct
+    #: over the take, 99.3 % with this). Fit 2 then starts from the pelvis moved onto its points,
+    #: the thorax and head left where they are and the thighs turned as they were
+    #: (``boot.move_free_root``): carried along with the pelvis, RoboSM's thorax (seed 1) ended
+    #: 190-440 mm off and was lost for 800 frames.
     root_cluster_search: bool = True
     #: a labeled Free-jointed child turned more than free_flip_deg from its neutral orientation
     #: relative to its parent (a head labeled back to front) is re-matched every free_flip_every
@@ -340,7 +350,7 @@ class _Track:
     rms_ema: float = 0.0  # running fit RMS of the subject (mm)
     free_children: list[tuple[int, IntArray]] = field(default_factory=list)  # Free non-root segments, >= 3 markers
     free_rel0_R: list[FloatArray] = field(default_factory=list)  # their neutral child-to-parent rotations
-    root_clusters: list[IntArray] = field(default_factory=list)  # the markers of Free roots with >= 3 of them
+    root_clusters: list[tuple[int, IntArray]] = field(default_factory=list)  # Free roots with >= 3 markers
     pair_a: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # marker pairs on one rigid body
     pair_b: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     pair_d: FloatArray = field(default_factory=lambda: np.zeros(0))  # their model distance (mm)
@@ -557,8 +567,8 @@ class Labeler:
             for s in range(skel.n_segments)
             if int(skel.parent[s]) >= 0 and int(skel.joint_type[s]) == 6 and int((skel.marker_segment == s).sum()) >= 3
         ]
-        root_clusters = [m for m in (np.flatnonzero(skel.marker_segment == r).astype(np.int64) for r in free_roots(skel))
-                         if m.size >= 3]
+        root_clusters = [(r, np.flatnonzero(skel.marker_segment == r).astype(np.int64)) for r in free_roots(skel)
+                         if int((skel.marker_segment == r).sum()) >= 3]
         ref_poses = forward(skel, skel.zero_state())
         ref_R = ref_poses.seg2world_R[0]
         free_rel0_R = [ref_R[int(skel.parent[c])].T @ ref_R[c] for c, _ in free_children]
@@ -811,7 +821,9 @@ class Labeler:
             for i in tracked:
                 before = labels[i].copy()
                 if self.tracks[i].free_children or self.tracks[i].root_clusters:
-                    self._search_free_children(self.tracks[i], labels[i], fits1[i], points, taken)
+                    q_root = self._search_free_children(self.tracks[i], labels[i], fits1[i], points, taken)
+                    if q_root is not None:
+                        chain_q[i] = q_root
                     if self._check_free_flips(self.tracks[i], labels[i], fits1[i], points, taken):
                         flipped.add(i)
                 self._search_lost_segments(self.tracks[i], labels[i], fits1[i], points, taken)
@@ -962,20 +974,29 @@ class Labeler:
                        self._tight_sigma(t, new), t.skel.marker_segment, t.skel.marker_local, t.resid_ms,
                        float(cfg.gate_chi2), float(cfg.rigid_tol_mm))
 
-    def _search_free_children(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray, taken: BoolArray) -> None:
+    def _search_free_children(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray,
+                              taken: BoolArray) -> FloatArray | None:
         """A lost Free-jointed child (pyCGM's Thorax, Head: no fixed joint centre) is found by a
-        rigid-cluster match of its markers near where the chain predicts it; so is a lost Free
-        root (``LabelerConfig.root_cluster_search``), which is not audited."""
+        rigid-cluster match of its markers near where the chain predicts it, and a partly labeled
+        one is audited (markers added, never moved); so is a Free root, audited only while one
+        label holds it (``LabelerConfig.root_cluster_search``). Returns, when a root was relabeled, the first
+        fit's state with that root moved onto its points (``boot.move_free_root``): fit 2 starts
+        there."""
+        from vststream.labeling.assign import kabsch
+
         cfg = self.config
         model = np.asarray(fit.model_markers, dtype=np.float64)
         n_children = len(t.free_children)
-        roots = t.root_clusters if cfg.root_cluster_search else []
-        for g, sm in enumerate([sm for _, sm in t.free_children] + roots):
+        q_root: FloatArray | None = None
+        for g, (seg, sm) in enumerate(t.free_children + (t.root_clusters if cfg.root_cluster_search else [])):
             had = lab[sm].copy()
             n_had = int((had >= 0).sum())
             lost = n_had == 0 and int(t.miss[sm].min()) >= cfg.reacq_after_frames
             eager = self._frame_index < t.eager_until
-            audit = g < n_children and 0 < n_had < sm.size and (eager or (self._frame_index + g) % max(cfg.audit_frames, 1) == 0)
+            # a root only while a single label holds it (the fit turns it about that marker): one
+            # held by two or more is placed well enough, and auditing it cost the demo 0.1 %
+            audit = 0 < n_had < (sm.size if g < n_children else 2) and (
+                eager or (self._frame_index + g) % max(cfg.audit_frames, 1) == 0)
             if not (lost and (eager or (self._frame_index + g) % max(cfg.long_lost_every, 1) == 0)) and not audit:
                 continue
             avail = ~taken
@@ -996,6 +1017,12 @@ class Labeler:
             lab[sm] = cl
             taken[cl[cl >= 0]] = True
             self.stats["segment_searches_found"] += 1
+            if g >= n_children:
+                ok = cl >= 0
+                rot, tr = kabsch(model[sm][ok], points[cl[ok]])
+                q_root = move_free_root(t.skel, np.asarray(fit.q if q_root is None else q_root, dtype=np.float64),
+                                        seg, rot, tr)
+        return q_root
 
     def _free_turn_deg(self, t: _Track, g: int, lab_g: IntArray, points: FloatArray, parent_R: FloatArray) -> float:
         """How far (degrees) the Free child ``g`` labeled ``lab_g`` is turned from its neutral

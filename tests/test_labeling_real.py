@@ -235,6 +235,42 @@ def test_a_pelvis_held_by_one_label_is_labeled_whole_and_leaves_the_thorax_where
     assert wrong == []
 
 
+@pytest.mark.parametrize("foot_search", [True, False])
+def test_a_foot_seen_again_under_a_hidden_shank_is_found_about_the_knee(foot_search: bool) -> None:
+    """Sample_SM walking (seed 2): the left foot's markers and then LTIB and LANK are hidden; LHEE
+    and LTOE come back at frame 2075 while the shank's stay hidden. With nothing on the tibia its
+    Ball knee was held while the real one swung, the held foot drifted 150-340 mm off, and the foot
+    was found only once the shank was seen again (2096). A foot under a hidden shank, its thigh
+    posed, is now searched about the knee (``limbs.find_foot``: two free points at the foot's pair
+    distance that admit an ankle centre at the shank's length from the knee): found on 2077.
+    ``foot_search=False`` shows the episode is still there."""
+    import dataclasses
+
+    from vststream.labeling.labeler import LabelerConfig
+    from vststream.labeling.processor import FrameProcessor
+    from vststream.labeling.score import wanted_points
+    from vststream.sim import Simulator, preset
+    from vststream.sim.models import load_model
+
+    name, skel = load_model(str(shared_data("vst/cadop-pyCGM/Sample_SM.vsk")))[0]
+    sim = Simulator(skel, preset("target", frames=2096, seed=2))
+    proc = FrameProcessor([(name, skel)], rate_hz=240.0,
+                          config=dataclasses.replace(LabelerConfig(), foot_search=foot_search))
+    tib, ank, hee, toe = (skel.marker_names.index(m) for m in ("LTIB", "LANK", "LHEE", "LTOE"))
+    shank_hidden = []
+    wrong = []
+    for i in range(1900, 2096):  # from a boot 0.7 s before
+        f = sim.frame(i)
+        proc.process(f.to_marker_frame())
+        truth = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)
+        if 2075 <= i < 2080:
+            shank_hidden.append(bool(truth[tib] < 0 and truth[ank] < 0 and truth[hee] >= 0 and truth[toe] >= 0))
+        if i >= 2078:
+            wrong += [(i, skel.marker_names[m]) for m in (hee, toe) if truth[m] >= 0 and proc.last_labels[0][m] != truth[m]]
+    assert all(shank_hidden)  # the episode is there (a change of the simulator shows)
+    assert (wrong == []) == foot_search, wrong[:4]
+
+
 @pytest.mark.timeout(120)
 def test_a_shank_seen_again_by_one_marker_finds_its_other_markers() -> None:
     """Sample_SM walking (seed 2): the left foot and shank markers are hidden, then the foot's and

@@ -110,6 +110,7 @@ from vststream.labeling.kernels import (
     nb_update_state,
     nb_valid_points,
 )
+from vststream.labeling.limbs import HangingFoot, find_foot, hanging_feet, other_foot_fits, swing_shank
 from vststream.labeling.predict import Predictor, prediction_sigma
 from vststream.labeling.reacquire import (
     CHIRAL_MIN,
@@ -188,6 +189,11 @@ class LabelerConfig:
     #: (``boot.move_free_root``): carried along with the pelvis, RoboSM's thorax (seed 1) ended
     #: 190-440 mm off and was lost for 800 frames.
     root_cluster_search: bool = True
+    #: A foot (two markers) under a hidden shank, its thigh posed, is searched about the knee
+    #: (``limbs.py``): two free points at the foot's pair distance that admit an ankle centre at
+    #: the shank's length from the knee, within foot_tol_mm; one such pair alone is taken.
+    foot_search: bool = True
+    foot_tol_mm: float = 15.0
     #: a labeled Free-jointed child turned more than free_flip_deg from its neutral orientation
     #: relative to its parent (a head labeled back to front) is re-matched every free_flip_every
     #: frames (staggered); a rigid labeling within free_flip_accept_deg of neutral replaces it.
@@ -351,6 +357,7 @@ class _Track:
     free_children: list[tuple[int, IntArray]] = field(default_factory=list)  # Free non-root segments, >= 3 markers
     free_rel0_R: list[FloatArray] = field(default_factory=list)  # their neutral child-to-parent rotations
     root_clusters: list[tuple[int, IntArray]] = field(default_factory=list)  # Free roots with >= 3 markers
+    hanging_feet: list[HangingFoot] = field(default_factory=list)  # feet under a Ball shank (limbs.py)
     pair_a: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # marker pairs on one rigid body
     pair_b: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     pair_d: FloatArray = field(default_factory=lambda: np.zeros(0))  # their model distance (mm)
@@ -587,6 +594,7 @@ class Labeler:
             free_children=free_children,
             free_rel0_R=free_rel0_R,
             root_clusters=root_clusters,
+            hanging_feet=hanging_feet(skel) if self.config.foot_search else [],
             pair_a=pair_a,
             pair_b=pair_b,
             pair_d=pair_d,
@@ -827,6 +835,10 @@ class Labeler:
                     if self._check_free_flips(self.tracks[i], labels[i], fits1[i], points, taken):
                         flipped.add(i)
                 self._search_lost_segments(self.tracks[i], labels[i], fits1[i], points, taken)
+                if self.tracks[i].hanging_feet:
+                    q_foot = self._search_hanging_feet(self.tracks[i], labels[i], fits1[i], points, taken)
+                    if q_foot is not None:
+                        chain_q[i] = q_foot
                 q_chain = self._search_lost_chains(self.tracks[i], labels[i], fits1[i], points, taken)
                 if q_chain is None:
                     q_chain = self._audit_swaps(self.tracks[i], labels[i], fits1[i], points)
@@ -1023,6 +1035,47 @@ class Labeler:
                 q_root = move_free_root(t.skel, np.asarray(fit.q if q_root is None else q_root, dtype=np.float64),
                                         seg, rot, tr)
         return q_root
+
+    def _search_hanging_feet(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray,
+                             taken: BoolArray) -> FloatArray | None:
+        """A foot with at most one label, lost a while, under a shank with none, its thigh posed by
+        the first fit, is searched about the knee (``limbs.find_foot``). Returns the first fit's
+        state with the shank swung to the found ankle (fit 2 starts there), or None."""
+        due = [hf for hf in t.hanging_feet if int(lab[hf.between].max()) < 0]
+        if not due:
+            return None  # every shank has a label: the common case
+        cfg = self.config
+        q_out: FloatArray | None = None
+        seg_R = np.asarray(fit.seg2world_R, dtype=np.float64)
+        seg_t = np.asarray(fit.seg2world_t, dtype=np.float64)
+        det = np.asarray(fit.dof_determined, dtype=np.bool_)
+        skel = t.skel
+        for hf in due:
+            fl = lab[hf.markers]
+            if int((fl >= 0).sum()) > 1 or int(t.miss[hf.markers].max()) < cfg.reacq_after_frames:
+                continue
+            a0, n_a = int(skel.dof_start[hf.anchor]), int(skel.dof_count[hf.anchor])
+            if not det[a0 : a0 + n_a].all() or int(lab[skel.marker_segment == hf.anchor].max()) < 0:
+                continue  # the thigh has to be posed, by labels of its own
+            knee = seg_t[hf.anchor] + seg_R[hf.anchor] @ skel.pre_t[hf.shank]
+            p = int(skel.parent[hf.foot])
+            ankle_now = seg_t[p] + seg_R[p] @ skel.pre_t[hf.foot]
+            avail = ~taken
+            avail[fl[fl >= 0]] = True
+            got = find_foot(hf, knee, ankle_now, points, avail, pair_tol_mm=cfg.foot_tol_mm, reach_tol_mm=cfg.foot_tol_mm)
+            if got is None:
+                continue
+            cl, ankle = got
+            if any(other_foot_fits(o, seg_t[o.anchor] + seg_R[o.anchor] @ skel.pre_t[o.shank], points[cl], cfg.foot_tol_mm)
+                   for o in t.hanging_feet if o is not hf and int(lab[o.markers].min()) < 0):
+                continue  # the other foot's points fit this one as well (feet close together): ambiguous
+            taken[fl[fl >= 0]] = False
+            lab[hf.markers] = cl
+            taken[cl] = True
+            self.stats["segment_searches_found"] += 1
+            q0 = np.asarray(fit.q if q_out is None else q_out, dtype=np.float64)
+            q_out = swing_shank(skel, q0, hf, ankle_now, ankle, knee, seg_R[hf.anchor])
+        return q_out
 
     def _free_turn_deg(self, t: _Track, g: int, lab_g: IntArray, points: FloatArray, parent_R: FloatArray) -> float:
         """How far (degrees) the Free child ``g`` labeled ``lab_g`` is turned from its neutral

@@ -1,0 +1,98 @@
+"""The search for a foot under a hidden shank (``vststream.labeling.limbs``): its geometry, which
+models have such feet, and that it takes one candidate only."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vststream.labeling.limbs import HangingFoot, ankle_centres, find_foot, hanging_feet
+
+
+def _foot(shank_len: float = 400.0, heel: float = 60.0, toe: float = 150.0, pair: float = 180.0) -> HangingFoot:
+    return HangingFoot(foot=2, markers=np.array([0, 1], dtype=np.int64), shank=1, anchor=0,
+                       between=np.array([2], dtype=np.int64), shank_len=shank_len,
+                       ankle_to=np.array([heel, toe]), pair_mm=pair)
+
+
+def _place(rng: np.random.Generator, hf: HangingFoot) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A knee, an ankle at the shank's length below it and the two foot markers at their distances
+    from the ankle and from each other."""
+    knee = rng.uniform(-500, 500, 3) + np.array([0.0, 0.0, 500.0])
+    d = rng.normal(size=3)
+    d[2] = -abs(d[2]) - 1.0
+    ankle = knee + hf.shank_len * d / np.linalg.norm(d)
+    while True:
+        heel = ankle + hf.ankle_to[0] * _unit(rng)
+        # toe: on the sphere about the ankle, at the pair distance from the heel
+        for _ in range(200):
+            toe = ankle + hf.ankle_to[1] * _unit(rng)
+            if abs(np.linalg.norm(toe - heel) - hf.pair_mm) < 2.0:
+                return knee, ankle, heel, toe
+
+
+def _unit(rng: np.random.Generator) -> np.ndarray:
+    v = rng.normal(size=3)
+    return np.asarray(v / np.linalg.norm(v))
+
+
+def test_ankle_centres_meet_all_three_distances_and_include_the_true_one() -> None:
+    rng = np.random.default_rng(0)
+    hf = _foot()
+    for _ in range(20):
+        knee, ankle, heel, toe = _place(rng, hf)
+        dh, dt = float(np.linalg.norm(heel - ankle)), float(np.linalg.norm(toe - ankle))
+        cands = ankle_centres(knee, hf.shank_len, heel, toe, dh, dt, tol_mm=5.0)
+        assert 1 <= len(cands) <= 2
+        for a in cands:
+            assert np.linalg.norm(a - heel) == pytest.approx(dh, abs=1e-6)
+            assert np.linalg.norm(a - toe) == pytest.approx(dt, abs=1e-6)
+            assert np.linalg.norm(a - knee) == pytest.approx(hf.shank_len, abs=5.0)
+        assert min(float(np.linalg.norm(a - ankle)) for a in cands) < 1e-6
+
+
+def test_a_pair_out_of_the_shanks_reach_admits_no_ankle() -> None:
+    hf = _foot()
+    knee = np.zeros(3)
+    heel = np.array([0.0, 0.0, -900.0])
+    toe = heel + np.array([180.0, 0.0, 0.0])
+    assert ankle_centres(knee, hf.shank_len, heel, toe, 60.0, 150.0, tol_mm=15.0) == []
+
+
+def test_find_foot_takes_the_one_pair_that_fits_and_none_of_two() -> None:
+    rng = np.random.default_rng(1)
+    hf = _foot()
+    knee, ankle, heel, toe = _place(rng, hf)
+    hf = _foot(heel=float(np.linalg.norm(heel - ankle)), toe=float(np.linalg.norm(toe - ankle)),
+               pair=float(np.linalg.norm(heel - toe)))
+    ghosts = knee + rng.uniform(-1500, 1500, (6, 3))
+    points = np.vstack([ghosts[:3], heel, ghosts[3:], toe])
+    avail = np.ones(len(points), dtype=bool)
+    got = find_foot(hf, knee, ankle, points, avail, pair_tol_mm=15.0, reach_tol_mm=15.0)
+    assert got is not None
+    assert got[0].tolist() == [3, 7]
+    assert np.linalg.norm(got[1] - ankle) < 1e-6
+    avail[7] = False  # the toe claimed by somebody else: nothing left to take
+    assert find_foot(hf, knee, ankle, points, avail, pair_tol_mm=15.0, reach_tol_mm=15.0) is None
+    # the same foot twice (another foot's points a few mm off): two candidates, taken neither
+    shift = np.array([0.0, 3.0, 0.0])
+    twice = np.vstack([points, heel + shift, toe + shift])
+    got2 = find_foot(hf, knee, ankle, twice, np.ones(len(twice), dtype=bool), pair_tol_mm=15.0, reach_tol_mm=15.0)
+    assert got2 is None
+
+
+def test_pig_models_have_two_hanging_feet_and_the_demo_none() -> None:
+    from tests.conftest import shared_data
+    from vststream.kinematics import compile as compile_model
+    from vststream.sim.models import load_model
+    from vststream.template import load_demo
+
+    assert hanging_feet(compile_model(load_demo())) == []  # its knees are hinges, its ankles on the tibia
+    skel = load_model(str(shared_data("vst/cadop-pyCGM/RoboSM.vsk")))[0][1]
+    feet = hanging_feet(skel)
+    names = skel.marker_names
+    assert sorted(tuple(names[m] for m in hf.markers) for hf in feet) == [("LHEE", "LTOE"), ("RHEE", "RTOE")]
+    for hf in feet:
+        assert sorted(names[m][1:] for m in hf.between) == ["ANK", "TIB"]
+        assert skel.segment_names[hf.anchor].endswith("Femur")
+        assert 300.0 < hf.shank_len < 500.0

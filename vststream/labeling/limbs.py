@@ -1,0 +1,175 @@
+"""A foot found about the knee while its shank is hidden (pure, synchronous).
+
+A PiG foot (HEE, TOE) hangs from the tibia (TIB) through a Dummy-joined segment (ANK). With TIB
+and ANK hidden nothing poses the tibia: its Ball knee is held while the real one swings, and the
+held foot drifts 150-340 mm from where its markers are, beyond every gate and search. Where the
+foot can be is still bounded: the ankle's joint centre lies at the tibia's fixed length from the
+knee's, and each foot marker at its fixed distance from the ankle's. Two free points at the foot
+pair's distance that admit such an ankle are a candidate; one candidate alone is taken.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from vststream.geometry.rotations import helical_to_matrix, matrix_to_helical
+from vststream.kinematics.forward import forward
+from vststream.kinematics.tree import JointType, Skeleton
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
+
+
+@dataclass(frozen=True, slots=True)
+class HangingFoot:
+    """A two-marker segment under one Ball-jointed segment (the shank) and Dummy-joined ones."""
+
+    foot: int  # the foot's segment
+    markers: IntArray  # (2,) its markers
+    shank: int  # the Ball-jointed segment whose joint is the knee
+    anchor: int  # the shank's parent (the thigh)
+    between: IntArray  # the markers of the shank and of the Dummy segments down to the foot
+    shank_len: float  # knee centre to ankle centre (mm)
+    ankle_to: FloatArray  # (2,) ankle centre to each foot marker (mm)
+    pair_mm: float  # between the two foot markers (mm)
+
+
+def hanging_feet(skel: Skeleton) -> list[HangingFoot]:
+    """Every segment with exactly two markers whose parent chain, through Dummy joints, reaches one
+    Ball-jointed segment with markers of its own under a parent with markers (PiG's feet)."""
+    ref = forward(skel, skel.zero_state())
+    seg_R, seg_t = ref.seg2world_R[0], ref.seg2world_t[0]
+    mk = ref.markers[0]
+    seg = skel.marker_segment
+    out = []
+    for f in range(skel.n_segments):
+        fm = np.flatnonzero(seg == f).astype(np.int64)
+        if fm.size != 2 or int(skel.joint_type[f]) not in (JointType.BALL, JointType.HARDYSPICER):
+            continue
+        chain = []
+        s = int(skel.parent[f])
+        while s >= 0 and int(skel.joint_type[s]) == JointType.DUMMY:
+            chain.append(s)
+            s = int(skel.parent[s])
+        if s < 0 or int(skel.joint_type[s]) != JointType.BALL or int(skel.parent[s]) < 0:
+            continue
+        shank, anchor = s, int(skel.parent[s])
+        between = np.flatnonzero(np.isin(seg, [shank, *chain])).astype(np.int64)
+        if between.size == 0 or not (seg == anchor).any():
+            continue
+        knee = seg_t[anchor] + seg_R[anchor] @ skel.pre_t[shank]
+        p = int(skel.parent[f])
+        ankle = seg_t[p] + seg_R[p] @ skel.pre_t[f]
+        out.append(HangingFoot(
+            foot=f, markers=fm, shank=shank, anchor=anchor, between=between,
+            shank_len=float(np.linalg.norm(ankle - knee)),
+            ankle_to=np.linalg.norm(mk[fm] - ankle, axis=1),
+            pair_mm=float(np.linalg.norm(mk[fm[0]] - mk[fm[1]])),
+        ))
+    return out
+
+
+def ankle_centres(knee: FloatArray, length: float, p: FloatArray, q: FloatArray, dp: float, dq: float,
+                  tol_mm: float) -> list[FloatArray]:
+    """Points A with |A - knee| = length, |A - p| = dp, |A - q| = dq (two, one, or none), allowing
+    ``tol_mm`` on the knee distance: where the circle of the last two meets the first sphere, or
+    the circle's point nearest to meeting it."""
+    u = q - p
+    dist = float(np.linalg.norm(u))
+    if dist < 1e-6:
+        return []
+    u = u / dist
+    a = (dp * dp - dq * dq + dist * dist) / (2.0 * dist)
+    r2 = dp * dp - a * a
+    if r2 < 0.0:
+        if r2 < -(tol_mm * tol_mm):
+            return []
+        r2 = 0.0
+    r = float(np.sqrt(r2))
+    c = p + a * u
+    w = c - knee
+    w_perp = w - float(w @ u) * u
+    m = float(np.linalg.norm(w_perp))
+    if m < 1e-9 or r < 1e-9:
+        return [c] if abs(float(np.linalg.norm(w)) - length) <= tol_mm else []
+    e1 = w_perp / m
+    e2 = np.cross(u, e1)
+    # |X - knee|^2 = |w|^2 + r^2 + 2 r m cos(theta), theta measured from e1
+    base = float(w @ w) + r * r
+    cos_t = (length * length - base) / (2.0 * r * m)
+    if cos_t > 1.0 or cos_t < -1.0:
+        edge = 1.0 if cos_t > 1.0 else -1.0
+        x = c + r * edge * e1
+        if abs(float(np.linalg.norm(x - knee)) - length) > tol_mm:
+            return []
+        return [x]
+    sin_t = float(np.sqrt(max(0.0, 1.0 - cos_t * cos_t)))
+    return [c + r * (cos_t * e1 + sin_t * e2), c + r * (cos_t * e1 - sin_t * e2)]
+
+
+def find_foot(hf: HangingFoot, knee: FloatArray, near: FloatArray, points: FloatArray, available: BoolArray, *,
+              pair_tol_mm: float, reach_tol_mm: float) -> tuple[IntArray, FloatArray] | None:
+    """The one labeling (points for the foot's two markers) that a foot hanging from ``knee``
+    admits among the available points, and of the ankle centres it implies the one nearest
+    ``near``; None when there is none or more than one."""
+    idx = np.flatnonzero(available)
+    if idx.size < 2:
+        return None
+    pts = points[idx]
+    d = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2)
+    ii, jj = np.nonzero(np.abs(d - hf.pair_mm) < pair_tol_mm)
+    found: list[tuple[int, int, FloatArray]] = []
+    # a point farther from the knee than the shank and the marker's ankle distance together is out
+    reach = np.linalg.norm(pts - knee, axis=1)
+    for i, j in zip(ii.tolist(), jj.tolist(), strict=True):
+        if i == j:
+            continue
+        if reach[i] > hf.shank_len + hf.ankle_to[0] + reach_tol_mm or reach[j] > hf.shank_len + hf.ankle_to[1] + reach_tol_mm:
+            continue
+        cands = ankle_centres(knee, hf.shank_len, pts[i], pts[j], float(hf.ankle_to[0]), float(hf.ankle_to[1]),
+                              reach_tol_mm)
+        if cands:
+            best = min(cands, key=lambda x: float(np.linalg.norm(x - near)))
+            found.append((int(idx[i]), int(idx[j]), best))
+            if len(found) > 1:
+                return None
+    if len(found) != 1:
+        return None
+    a, b, ankle = found[0]
+    return np.array([a, b], dtype=np.int64), ankle
+
+
+def other_foot_fits(hf: HangingFoot, knee: FloatArray, pair: FloatArray, tol_mm: float) -> bool:
+    """Whether the two points ``pair`` (2, 3) could be foot ``hf``'s, hanging from ``knee``."""
+    if abs(float(np.linalg.norm(pair[0] - pair[1])) - hf.pair_mm) >= tol_mm:
+        return False
+    return bool(ankle_centres(knee, hf.shank_len, pair[0], pair[1], float(hf.ankle_to[0]), float(hf.ankle_to[1]),
+                              tol_mm))
+
+
+def swing_shank(skel: Skeleton, q_ref: FloatArray, hf: HangingFoot, ankle_now: FloatArray, ankle_new: FloatArray,
+                knee: FloatArray, anchor_R: FloatArray) -> FloatArray:
+    """``q_ref`` with the shank's Ball joint turned by the least rotation about the knee that takes
+    its ankle centre from ``ankle_now`` to ``ankle_new``."""
+    a = ankle_now - knee
+    b = ankle_new - knee
+    na, nb = float(np.linalg.norm(a)), float(np.linalg.norm(b))
+    q = q_ref.copy()
+    if na < 1e-6 or nb < 1e-6:
+        return q
+    a, b = a / na, b / nb
+    axis = np.cross(a, b)
+    s = float(np.linalg.norm(axis))
+    c = float(a @ b)
+    if s < 1e-9:
+        return q
+    turn = helical_to_matrix(axis / s * float(np.arctan2(s, c)))
+    d0 = int(skel.dof_start[hf.shank])
+    jr = anchor_R @ skel.pre_R[hf.shank]
+    q[d0 : d0 + 3] = matrix_to_helical(jr.T @ turn @ jr @ helical_to_matrix(q_ref[d0 : d0 + 3]))
+    q[skel.dof_locked] = skel.dof_lock_value[skel.dof_locked]
+    return q

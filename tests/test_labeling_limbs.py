@@ -1,5 +1,5 @@
 """The search for a foot under a hidden shank (``vststream.labeling.limbs``): its geometry, which
-models have such feet, and that it takes one candidate only."""
+models have such feet, and that it takes a candidate only when it is clearly the best."""
 
 from __future__ import annotations
 
@@ -9,10 +9,15 @@ import pytest
 from vststream.labeling.limbs import HangingFoot, ankle_centres, find_foot, hanging_feet
 
 
-def _foot(shank_len: float = 400.0, heel: float = 60.0, toe: float = 150.0, pair: float = 180.0) -> HangingFoot:
+def _foot(shank_len: float = 400.0, heel: float = 60.0, toe: float = 150.0, pair: float = 180.0,
+          angles: tuple[float, float] = (150.0, 100.0)) -> HangingFoot:
     return HangingFoot(foot=2, markers=np.array([0, 1], dtype=np.int64), shank=1, anchor=0,
                        between=np.array([2], dtype=np.int64), shank_len=shank_len,
-                       ankle_to=np.array([heel, toe]), pair_mm=pair)
+                       ankle_to=np.array([heel, toe]), pair_mm=pair, ankle_deg=np.array(angles))
+
+
+def _deg(u: np.ndarray, v: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip(u @ v / np.linalg.norm(u) / np.linalg.norm(v), -1.0, 1.0))))
 
 
 def _place(rng: np.random.Generator, hf: HangingFoot) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -64,7 +69,8 @@ def test_find_foot_takes_the_one_pair_that_fits_and_none_of_two() -> None:
     hf = _foot()
     knee, ankle, heel, toe = _place(rng, hf)
     hf = _foot(heel=float(np.linalg.norm(heel - ankle)), toe=float(np.linalg.norm(toe - ankle)),
-               pair=float(np.linalg.norm(heel - toe)))
+               pair=float(np.linalg.norm(heel - toe)),
+               angles=(_deg(knee - ankle, heel - ankle), _deg(knee - ankle, toe - ankle)))
     ghosts = knee + rng.uniform(-1500, 1500, (6, 3))
     points = np.vstack([ghosts[:3], heel, ghosts[3:], toe])
     avail = np.ones(len(points), dtype=bool)

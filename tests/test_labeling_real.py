@@ -235,15 +235,18 @@ def test_a_pelvis_held_by_one_label_is_labeled_whole_and_leaves_the_thorax_where
     assert wrong == []
 
 
+@pytest.mark.parametrize("vsk", ["Sample_SM.vsk", "59993_Frame_SM.vsk"])
 @pytest.mark.parametrize("foot_search", [True, False])
-def test_a_foot_seen_again_under_a_hidden_shank_is_found_about_the_knee(foot_search: bool) -> None:
-    """Sample_SM walking (seed 2): the left foot's markers and then LTIB and LANK are hidden; LHEE
-    and LTOE come back at frame 2075 while the shank's stay hidden. With nothing on the tibia its
-    Ball knee was held while the real one swung, the held foot drifted 150-340 mm off, and the foot
-    was found only once the shank was seen again (2096). A foot under a hidden shank, its thigh
-    posed, is now searched about the knee (``limbs.find_foot``: two free points at the foot's pair
-    distance that admit an ankle centre at the shank's length from the knee): found on 2077.
-    ``foot_search=False`` shows the episode is still there."""
+def test_a_foot_seen_again_under_a_hidden_shank_is_found_about_the_knee(vsk: str, foot_search: bool) -> None:
+    """Sample_SM and 59993_Frame_SM walking (seed 2): the left foot's markers and then LTIB and LANK
+    are hidden; LHEE and LTOE come back at frame 2075 while the shank's stay hidden. With nothing on
+    the tibia its Ball knee was held while the real one swung, the held foot drifted 150-340 mm
+    off, and the foot was found only once the shank was seen again. A foot under a hidden shank,
+    its thigh posed, is now searched about the knee (``limbs.find_foot``: two free points at the
+    foot's pair distance that admit an ankle centre at the shank's length from the knee). In
+    59993 the same two points heel for toe admit one too; the pair whose markers sit nearer their
+    neutral angles at the ankle is taken. Found on 2077 in both. ``foot_search=False`` shows the
+    episode is still there."""
     import dataclasses
 
     from vststream.labeling.labeler import LabelerConfig
@@ -252,7 +255,7 @@ def test_a_foot_seen_again_under_a_hidden_shank_is_found_about_the_knee(foot_sea
     from vststream.sim import Simulator, preset
     from vststream.sim.models import load_model
 
-    name, skel = load_model(str(shared_data("vst/cadop-pyCGM/Sample_SM.vsk")))[0]
+    name, skel = load_model(str(shared_data(f"vst/cadop-pyCGM/{vsk}")))[0]
     sim = Simulator(skel, preset("target", frames=2096, seed=2))
     proc = FrameProcessor([(name, skel)], rate_hz=240.0,
                           config=dataclasses.replace(LabelerConfig(), foot_search=foot_search))

@@ -5,7 +5,8 @@ and ANK hidden nothing poses the tibia: its Ball knee is held while the real one
 held foot drifts 150-340 mm from where its markers are, beyond every gate and search. Where the
 foot can be is still bounded: the ankle's joint centre lies at the tibia's fixed length from the
 knee's, and each foot marker at its fixed distance from the ankle's. Two free points at the foot
-pair's distance that admit such an ankle are a candidate; one candidate alone is taken.
+pair's distance that admit such an ankle are a candidate; of several, the one whose markers sit
+nearest their neutral angles at the ankle, if clearly so (``find_foot``).
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ class HangingFoot:
     shank_len: float  # knee centre to ankle centre (mm)
     ankle_to: FloatArray  # (2,) ankle centre to each foot marker (mm)
     pair_mm: float  # between the two foot markers (mm)
+    ankle_deg: FloatArray  # (2,) at the ankle centre, each marker's angle from the shank's axis (neutral pose)
 
 
 def hanging_feet(skel: Skeleton) -> list[HangingFoot]:
@@ -69,6 +71,7 @@ def hanging_feet(skel: Skeleton) -> list[HangingFoot]:
             shank_len=float(np.linalg.norm(ankle - knee)),
             ankle_to=np.linalg.norm(mk[fm] - ankle, axis=1),
             pair_mm=float(np.linalg.norm(mk[fm[0]] - mk[fm[1]])),
+            ankle_deg=np.array([_angle_deg(knee - ankle, mk[m] - ankle) for m in fm]),
         ))
     return out
 
@@ -111,18 +114,25 @@ def ankle_centres(knee: FloatArray, length: float, p: FloatArray, q: FloatArray,
     return [c + r * (cos_t * e1 + sin_t * e2), c + r * (cos_t * e1 - sin_t * e2)]
 
 
+def _angle_deg(u: FloatArray, v: FloatArray) -> float:
+    c = float(u @ v) / max(float(np.linalg.norm(u) * np.linalg.norm(v)), 1e-12)
+    return float(np.degrees(np.arccos(min(1.0, max(-1.0, c)))))
+
+
 def find_foot(hf: HangingFoot, knee: FloatArray, near: FloatArray, points: FloatArray, available: BoolArray, *,
-              pair_tol_mm: float, reach_tol_mm: float) -> tuple[IntArray, FloatArray] | None:
-    """The one labeling (points for the foot's two markers) that a foot hanging from ``knee``
-    admits among the available points, and of the ankle centres it implies the one nearest
-    ``near``; None when there is none or more than one."""
+              pair_tol_mm: float, reach_tol_mm: float, margin_deg: float = 10.0) -> tuple[IntArray, FloatArray] | None:
+    """The labeling (points for the foot's two markers) that a foot hanging from ``knee`` admits
+    among the available points, and of the ankle centres it implies the one nearest ``near``.
+    Distances alone admit the same two points heel for toe as well: of several candidates the one
+    whose markers sit at the ankle nearest their neutral angles from the shank's axis is taken, if
+    it is nearer by ``margin_deg`` (RMS over the two) than every other; else None."""
     idx = np.flatnonzero(available)
     if idx.size < 2:
         return None
     pts = points[idx]
     d = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2)
     ii, jj = np.nonzero(np.abs(d - hf.pair_mm) < pair_tol_mm)
-    found: list[tuple[int, int, FloatArray]] = []
+    found: list[tuple[float, int, int, FloatArray]] = []
     # a point farther from the knee than the shank and the marker's ankle distance together is out
     reach = np.linalg.norm(pts - knee, axis=1)
     for i, j in zip(ii.tolist(), jj.tolist(), strict=True):
@@ -134,12 +144,15 @@ def find_foot(hf: HangingFoot, knee: FloatArray, near: FloatArray, points: Float
                               reach_tol_mm)
         if cands:
             best = min(cands, key=lambda x: float(np.linalg.norm(x - near)))
-            found.append((int(idx[i]), int(idx[j]), best))
-            if len(found) > 1:
-                return None
-    if len(found) != 1:
+            axis = knee - best  # both centres give the same angles (mirror images about K, p, q)
+            dev = np.array([_angle_deg(axis, pts[i] - best), _angle_deg(axis, pts[j] - best)]) - hf.ankle_deg
+            found.append((float(np.sqrt(np.mean(dev * dev))), int(idx[i]), int(idx[j]), best))
+    if not found:
         return None
-    a, b, ankle = found[0]
+    found.sort(key=lambda x: x[0])
+    if len(found) > 1 and found[1][0] - found[0][0] < margin_deg:
+        return None
+    _, a, b, ankle = found[0]
     return np.array([a, b], dtype=np.int64), ankle
 
 

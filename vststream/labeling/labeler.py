@@ -63,7 +63,7 @@ import numpy as np
 import numpy.typing as npt
 
 from vststream.kinematics.tree import JointType, Skeleton
-from vststream.labeling.assign import CHI2_3_999, assign
+from vststream.labeling.assign import CHI2_3_999, assign, kabsch
 from vststream.labeling.boot import (
     BootConfig,
     SolverLike,
@@ -994,15 +994,13 @@ class Labeler:
         label holds it (``LabelerConfig.root_cluster_search``). Returns, when a root was relabeled, the first
         fit's state with that root moved onto its points (``boot.move_free_root``): fit 2 starts
         there."""
-        from vststream.labeling.assign import kabsch
-
         cfg = self.config
         model = np.asarray(fit.model_markers, dtype=np.float64)
         n_children = len(t.free_children)
         q_root: FloatArray | None = None
         for g, (seg, sm) in enumerate(t.free_children + (t.root_clusters if cfg.root_cluster_search else [])):
             had = lab[sm].copy()
-            n_had = int((had >= 0).sum())
+            n_had = int(np.count_nonzero(had >= 0))
             lost = n_had == 0 and int(t.miss[sm].min()) >= cfg.reacq_after_frames
             eager = self._frame_index < t.eager_until
             # a root only while a single label holds it (the fit turns it about that marker): one
@@ -1041,7 +1039,7 @@ class Labeler:
         """A foot with at most one label, lost a while, under a shank with none, its thigh posed by
         the first fit, is searched about the knee (``limbs.find_foot``). Returns the first fit's
         state with the shank swung to the found ankle (fit 2 starts there), or None."""
-        due = [hf for hf in t.hanging_feet if int(lab[hf.between].max()) < 0]
+        due = [hf for hf in t.hanging_feet if all(lab[m] < 0 for m in hf.between_list)]
         if not due:
             return None  # every shank has a label: the common case
         cfg = self.config
@@ -1080,8 +1078,6 @@ class Labeler:
     def _free_turn_deg(self, t: _Track, g: int, lab_g: IntArray, points: FloatArray, parent_R: FloatArray) -> float:
         """How far (degrees) the Free child ``g`` labeled ``lab_g`` is turned from its neutral
         orientation relative to its parent (rigid fit of its model markers to the labeled points)."""
-        from vststream.labeling.assign import kabsch
-
         sm = t.free_children[g][1]
         ok = lab_g >= 0
         rot, _ = kabsch(t.skel.marker_local[sm][ok], points[lab_g[ok]])

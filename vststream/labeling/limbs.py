@@ -38,6 +38,7 @@ class HangingFoot:
     ankle_to: FloatArray  # (2,) ankle centre to each foot marker (mm)
     pair_mm: float  # between the two foot markers (mm)
     ankle_deg: FloatArray  # (2,) at the ankle centre, each marker's angle from the shank's axis (neutral pose)
+    between_list: tuple[int, ...] = ()  # ``between`` as ints (checked every frame)
 
 
 def hanging_feet(skel: Skeleton) -> list[HangingFoot]:
@@ -72,6 +73,7 @@ def hanging_feet(skel: Skeleton) -> list[HangingFoot]:
             ankle_to=np.linalg.norm(mk[fm] - ankle, axis=1),
             pair_mm=float(np.linalg.norm(mk[fm[0]] - mk[fm[1]])),
             ankle_deg=np.array([_angle_deg(knee - ankle, mk[m] - ankle) for m in fm]),
+            between_list=tuple(int(m) for m in between),
         ))
     return out
 

@@ -14,7 +14,9 @@ that flips them (or loses any other marker) shows.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -235,6 +237,23 @@ def test_a_pelvis_held_by_one_label_is_labeled_whole_and_leaves_the_thorax_where
     assert wrong == []
 
 
+def _seed2_walk(vsk: str, until: int, config: Any = None) -> Iterator[tuple[int, Any, Any, Any]]:
+    """A real model walking under the target preset (seed 2), labeled from a boot at frame 1900:
+    per frame the skeleton, the frame index, the simulator's truth (point per marker) and the labels."""
+    from vststream.labeling.processor import FrameProcessor
+    from vststream.labeling.score import wanted_points
+    from vststream.sim import Simulator, preset
+    from vststream.sim.models import load_model
+
+    name, skel = load_model(str(shared_data(f"vst/cadop-pyCGM/{vsk}")))[0]
+    sim = Simulator(skel, preset("target", frames=until, seed=2))
+    proc = FrameProcessor([(name, skel)], rate_hz=240.0, config=config)
+    for i in range(1900, until):
+        f = sim.frame(i)
+        proc.process(f.to_marker_frame())
+        yield skel, i, wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers), proc.last_labels[0]
+
+
 @pytest.mark.parametrize("vsk", ["Sample_SM.vsk", "59993_Frame_SM.vsk"])
 @pytest.mark.parametrize("foot_search", [True, False])
 def test_a_foot_seen_again_under_a_hidden_shank_is_found_about_the_knee(vsk: str, foot_search: bool) -> None:
@@ -250,26 +269,15 @@ def test_a_foot_seen_again_under_a_hidden_shank_is_found_about_the_knee(vsk: str
     import dataclasses
 
     from vststream.labeling.labeler import LabelerConfig
-    from vststream.labeling.processor import FrameProcessor
-    from vststream.labeling.score import wanted_points
-    from vststream.sim import Simulator, preset
-    from vststream.sim.models import load_model
 
-    name, skel = load_model(str(shared_data(f"vst/cadop-pyCGM/{vsk}")))[0]
-    sim = Simulator(skel, preset("target", frames=2096, seed=2))
-    proc = FrameProcessor([(name, skel)], rate_hz=240.0,
-                          config=dataclasses.replace(LabelerConfig(), foot_search=foot_search))
-    tib, ank, hee, toe = (skel.marker_names.index(m) for m in ("LTIB", "LANK", "LHEE", "LTOE"))
     shank_hidden = []
     wrong = []
-    for i in range(1900, 2096):  # from a boot 0.7 s before
-        f = sim.frame(i)
-        proc.process(f.to_marker_frame())
-        truth = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)
+    for skel, i, truth, lab in _seed2_walk(vsk, 2096, dataclasses.replace(LabelerConfig(), foot_search=foot_search)):
+        tib, ank, hee, toe = (skel.marker_names.index(m) for m in ("LTIB", "LANK", "LHEE", "LTOE"))
         if 2075 <= i < 2080:
             shank_hidden.append(bool(truth[tib] < 0 and truth[ank] < 0 and truth[hee] >= 0 and truth[toe] >= 0))
         if i >= 2078:
-            wrong += [(i, skel.marker_names[m]) for m in (hee, toe) if truth[m] >= 0 and proc.last_labels[0][m] != truth[m]]
+            wrong += [(i, skel.marker_names[m]) for m in (hee, toe) if truth[m] >= 0 and lab[m] != truth[m]]
     assert all(shank_hidden)  # the episode is there (a change of the simulator shows)
     assert (wrong == []) == foot_search, wrong[:4]
 
@@ -285,26 +293,15 @@ def test_a_shank_seen_again_by_one_marker_finds_its_other_markers() -> None:
     undetermined (its parent determined) is now searched every frame (``kernels.nb_group_selection``):
     LANK is labeled from 2095 and the foot, found about the ankle once the tibia is posed, a few
     frames later."""
-    from vststream.labeling.processor import FrameProcessor
-    from vststream.labeling.score import wanted_points
-    from vststream.sim import Simulator, preset
-    from vststream.sim.models import load_model
-
-    name, skel = load_model(str(shared_data("vst/cadop-pyCGM/Sample_SM.vsk")))[0]
-    sim = Simulator(skel, preset("target", frames=2113, seed=2))
-    proc = FrameProcessor([(name, skel)], rate_hz=240.0)
-    tib, ank, hee, toe = (skel.marker_names.index(m) for m in ("LTIB", "LANK", "LHEE", "LTOE"))
     tib_seen = []
     wrong = []
-    for i in range(1900, 2113):  # from a boot 0.8 s before
-        f = sim.frame(i)
-        proc.process(f.to_marker_frame())
-        truth = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)
+    for skel, i, truth, lab in _seed2_walk("Sample_SM.vsk", 2113):  # from a boot 0.8 s before
+        tib, ank, hee, toe = (skel.marker_names.index(m) for m in ("LTIB", "LANK", "LHEE", "LTOE"))
         if 2063 <= i < 2092:
             tib_seen.append(truth[tib] >= 0)
         # LANK by the tibia's audit; the foot, long lost, is searched every ``long_lost_every`` frames
         for m in (tib, ank) if 2096 <= i < 2100 else (tib, ank, hee, toe) if i >= 2100 else ():
-            if truth[m] >= 0 and proc.last_labels[0][m] != truth[m]:
+            if truth[m] >= 0 and lab[m] != truth[m]:
                 wrong.append((i, skel.marker_names[m]))
     assert not any(tib_seen)  # the episode is there (a change of the simulator shows)
     assert wrong == []

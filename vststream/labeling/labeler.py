@@ -191,7 +191,8 @@ class LabelerConfig:
     root_cluster_search: bool = True
     #: A foot (two markers) under a hidden shank, its thigh posed, is searched about the knee
     #: (``limbs.py``): two free points at the foot's pair distance that admit an ankle centre at
-    #: the shank's length from the knee, within foot_tol_mm; one such pair alone is taken.
+    #: the shank's length from the knee, within foot_tol_mm. Of several such pairs (the same two
+    #: points heel for toe, often) the one nearest its neutral angles at the ankle, if clearly so.
     foot_search: bool = True
     foot_tol_mm: float = 15.0
     #: a labeled Free-jointed child turned more than free_flip_deg from its neutral orientation

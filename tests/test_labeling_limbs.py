@@ -102,3 +102,16 @@ def test_pig_models_have_two_hanging_feet_and_the_demo_none() -> None:
         assert sorted(names[m][1:] for m in hf.between) == ["ANK", "TIB"]
         assert skel.segment_names[hf.anchor].endswith("Femur")
         assert 300.0 < hf.shank_len < 500.0
+
+
+def test_a_cloud_of_thousands_about_the_knee_is_not_searched() -> None:
+    """A frame of 4 000 points (bad input) is not turned into a 4 000 x 4 000 distance matrix: past
+    ``CLUSTER_MAX_POINTS`` points within the foot's reach the search gives up."""
+    from vststream.labeling.reacquire import CLUSTER_MAX_POINTS
+
+    rng = np.random.default_rng(2)
+    hf = _foot()
+    knee = np.zeros(3)
+    points = rng.uniform(-300.0, 300.0, (4000, 3))
+    assert (np.linalg.norm(points, axis=1) <= hf.shank_len + 150.0 + 15.0).sum() > CLUSTER_MAX_POINTS
+    assert find_foot(hf, knee, knee, points, np.ones(4000, dtype=bool), pair_tol_mm=15.0, reach_tol_mm=15.0) is None

@@ -19,6 +19,7 @@ import numpy.typing as npt
 from vststream.geometry.rotations import helical_to_matrix, matrix_to_helical
 from vststream.kinematics.forward import forward
 from vststream.kinematics.tree import JointType, Skeleton
+from vststream.labeling.reacquire import CLUSTER_MAX_POINTS
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -129,13 +130,15 @@ def find_foot(hf: HangingFoot, knee: FloatArray, near: FloatArray, points: Float
     whose markers sit at the ankle nearest their neutral angles from the shank's axis is taken, if
     it is nearer by ``margin_deg`` (RMS over the two) than every other; else None."""
     idx = np.flatnonzero(available)
-    if idx.size < 2:
+    # a point farther from the knee than the shank and a marker's ankle distance together is out
+    far = hf.shank_len + float(hf.ankle_to.max()) + reach_tol_mm
+    idx = idx[np.linalg.norm(points[idx] - knee, axis=1) <= far]
+    if idx.size < 2 or idx.size > CLUSTER_MAX_POINTS:  # a cloud of thousands: not searched
         return None
     pts = points[idx]
     d = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2)
     ii, jj = np.nonzero(np.abs(d - hf.pair_mm) < pair_tol_mm)
     found: list[tuple[float, int, int, FloatArray]] = []
-    # a point farther from the knee than the shank and the marker's ankle distance together is out
     reach = np.linalg.norm(pts - knee, axis=1)
     for i, j in zip(ii.tolist(), jj.tolist(), strict=True):
         if i == j:

@@ -115,3 +115,33 @@ def test_a_cloud_of_thousands_about_the_knee_is_not_searched() -> None:
     points = rng.uniform(-300.0, 300.0, (4000, 3))
     assert (np.linalg.norm(points, axis=1) <= hf.shank_len + 150.0 + 15.0).sum() > CLUSTER_MAX_POINTS
     assert find_foot(hf, knee, knee, points, np.ones(4000, dtype=bool), pair_tol_mm=15.0, reach_tol_mm=15.0) is None
+
+
+def test_a_pair_another_foot_could_hang_from_its_own_knee_is_refused() -> None:
+    """The labeler refuses a found pair when another foot not wholly labeled, of this subject or of
+    another (``Labeler._another_foot_fits``), could be hanging from its own knee with those points:
+    two feet close together in a stride, or two subjects side by side. RoboSM walking: the right
+    foot's true points are tested for the left foot."""
+    from tests.conftest import shared_data
+    from vststream.labeling.processor import FrameProcessor
+    from vststream.labeling.score import wanted_points
+    from vststream.sim import Simulator, preset
+    from vststream.sim.models import load_model
+
+    name, skel = load_model(str(shared_data("vst/cadop-pyCGM/RoboSM.vsk")))[0]
+    sim = Simulator(skel, preset("target", frames=400, seed=1).replace(occlusion=0.0, ghosts=0, ghosts_near=0))
+    proc = FrameProcessor([(name, skel)], rate_hz=240.0)
+    for i in range(400):
+        f = sim.frame(i)
+        proc.process(f.to_marker_frame())
+    labeler = proc._labeler
+    track = labeler.tracks[0]
+    left, right = sorted(track.hanging_feet, key=lambda hf: skel.marker_names[int(hf.markers[0])])
+    truth = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)
+    lab = proc.last_labels[0].copy()
+    assert (lab[right.markers] == truth[right.markers]).all()
+    pair = np.asarray(f.to_marker_frame().points, dtype=np.float64)[truth[right.markers]]
+    assert not labeler._another_foot_fits(left, pair, [(track, track.fit, lab)])  # the right foot is labeled
+    lab[right.markers] = -1
+    assert labeler._another_foot_fits(left, pair, [(track, track.fit, lab)])
+    assert not labeler._another_foot_fits(right, pair, [(track, track.fit, lab)])  # the left foot is labeled

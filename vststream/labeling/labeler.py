@@ -837,7 +837,8 @@ class Labeler:
                         flipped.add(i)
                 self._search_lost_segments(self.tracks[i], labels[i], fits1[i], points, taken)
                 if self.tracks[i].hanging_feet:
-                    q_foot = self._search_hanging_feet(self.tracks[i], labels[i], fits1[i], points, taken)
+                    others = [(self.tracks[j], fits1[j], labels[j]) for j in tracked if j != i]
+                    q_foot = self._search_hanging_feet(self.tracks[i], labels[i], fits1[i], points, taken, others)
                     if q_foot is not None:
                         chain_q[i] = q_foot
                 q_chain = self._search_lost_chains(self.tracks[i], labels[i], fits1[i], points, taken)
@@ -1035,11 +1036,13 @@ class Labeler:
                                         seg, rot, tr)
         return q_root
 
-    def _search_hanging_feet(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray,
-                             taken: BoolArray) -> FloatArray | None:
+    def _search_hanging_feet(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray, taken: BoolArray,
+                             others: Sequence[tuple[_Track, Any, IntArray]] = ()) -> FloatArray | None:
         """A foot with at most one label, lost a while, under a shank with none, its thigh posed by
-        the first fit, is searched about the knee (``limbs.find_foot``). Returns the first fit's
-        state with the shank swung to the found ankle (fit 2 starts there), or None."""
+        the first fit, is searched about the knee (``limbs.find_foot``). A pair that another foot
+        not wholly labeled, of this subject or of ``others`` (track, first fit, labels), could be
+        hanging from its own knee is refused. Returns the first fit's state with the shank swung
+        to the found ankle (fit 2 starts there), or None."""
         due = [hf for hf in t.hanging_feet if all(lab[m] < 0 for m in hf.between_list)]
         if not due:
             return None  # every shank has a label: the common case
@@ -1065,9 +1068,8 @@ class Labeler:
             if got is None:
                 continue
             cl, ankle = got
-            if any(other_foot_fits(o, seg_t[o.anchor] + seg_R[o.anchor] @ skel.pre_t[o.shank], points[cl], cfg.foot_tol_mm)
-                   for o in t.hanging_feet if o is not hf and int(lab[o.markers].min()) < 0):
-                continue  # the other foot's points fit this one as well (feet close together): ambiguous
+            if self._another_foot_fits(hf, points[cl], [(t, fit, lab), *others]):
+                continue  # another foot's points fit this one as well (feet close together): ambiguous
             taken[fl[fl >= 0]] = False
             lab[hf.markers] = cl
             taken[cl] = True
@@ -1075,6 +1077,20 @@ class Labeler:
             q0 = np.asarray(fit.q if q_out is None else q_out, dtype=np.float64)
             q_out = swing_shank(skel, q0, hf, ankle_now, ankle, knee, seg_R[hf.anchor])
         return q_out
+
+    def _another_foot_fits(self, hf: HangingFoot, pair: FloatArray, tracks: Sequence[tuple[_Track, Any, IntArray]]) -> bool:
+        """Whether ``pair`` could be the points of a foot other than ``hf`` that is not wholly
+        labeled, hanging from its own knee (each track with its first fit and labels)."""
+        for tr, fit, lab in tracks:
+            seg_R = np.asarray(fit.seg2world_R, dtype=np.float64)
+            seg_t = np.asarray(fit.seg2world_t, dtype=np.float64)
+            for o in tr.hanging_feet:
+                if o is hf or int(lab[o.markers].min()) >= 0:
+                    continue
+                knee = seg_t[o.anchor] + seg_R[o.anchor] @ tr.skel.pre_t[o.shank]
+                if other_foot_fits(o, knee, pair, self.config.foot_tol_mm):
+                    return True
+        return False
 
     def _free_turn_deg(self, t: _Track, g: int, lab_g: IntArray, points: FloatArray, parent_R: FloatArray) -> float:
         """How far (degrees) the Free child ``g`` labeled ``lab_g`` is turned from its neutral

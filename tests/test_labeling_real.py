@@ -237,7 +237,7 @@ def test_a_pelvis_held_by_one_label_is_labeled_whole_and_leaves_the_thorax_where
     assert wrong == []
 
 
-def _seed2_walk(vsk: str, until: int, config: Any = None) -> Iterator[tuple[int, Any, Any, Any]]:
+def _seed2_walk(vsk: str, until: int, config: Any = None) -> Iterator[tuple[Any, int, Any, Any]]:
     """A real model walking under the target preset (seed 2), labeled from a boot at frame 1900:
     per frame the skeleton, the frame index, the simulator's truth (point per marker) and the labels."""
     from vststream.labeling.processor import FrameProcessor

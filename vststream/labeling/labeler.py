@@ -358,6 +358,7 @@ class _Track:
     free_children: list[tuple[int, IntArray]] = field(default_factory=list)  # Free non-root segments, >= 3 markers
     free_rel0_R: list[FloatArray] = field(default_factory=list)  # their neutral child-to-parent rotations
     root_clusters: list[tuple[int, IntArray]] = field(default_factory=list)  # Free roots with >= 3 markers
+    root_cluster_markers: tuple[int, ...] = ()  # all their markers, as ints (checked every frame)
     hanging_feet: list[HangingFoot] = field(default_factory=list)  # feet under a Ball shank (limbs.py)
     pair_a: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # marker pairs on one rigid body
     pair_b: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
@@ -595,6 +596,7 @@ class Labeler:
             free_children=free_children,
             free_rel0_R=free_rel0_R,
             root_clusters=root_clusters,
+            root_cluster_markers=tuple(int(m) for _, sm in root_clusters for m in sm),
             hanging_feet=hanging_feet(skel) if self.config.foot_search else [],
             pair_a=pair_a,
             pair_b=pair_b,
@@ -829,7 +831,8 @@ class Labeler:
                 nb_claim(labels[i], taken, _NO_INDICES)
             for i in tracked:
                 before = labels[i].copy()
-                if self.tracks[i].free_children or self.tracks[i].root_clusters:
+                # a root with all its markers labeled has nothing to search: the common case
+                if self.tracks[i].free_children or any(labels[i][m] < 0 for m in self.tracks[i].root_cluster_markers):
                     q_root = self._search_free_children(self.tracks[i], labels[i], fits1[i], points, taken)
                     if q_root is not None:
                         chain_q[i] = q_root

@@ -110,7 +110,14 @@ from vststream.labeling.kernels import (
     nb_update_state,
     nb_valid_points,
 )
-from vststream.labeling.limbs import HangingFoot, find_foot, hanging_feet, other_foot_fits, swing_shank
+from vststream.labeling.limbs import (
+    HangingFoot,
+    find_foot,
+    hanging_feet,
+    joint_centre,
+    other_foot_fits,
+    swing_shank,
+)
 from vststream.labeling.predict import Predictor, prediction_sigma
 from vststream.labeling.reacquire import (
     CHIRAL_MIN,
@@ -1062,9 +1069,8 @@ class Labeler:
             a0, n_a = int(skel.dof_start[hf.anchor]), int(skel.dof_count[hf.anchor])
             if not det[a0 : a0 + n_a].all() or int(lab[skel.marker_segment == hf.anchor].max()) < 0:
                 continue  # the thigh has to be posed, by labels of its own
-            knee = seg_t[hf.anchor] + seg_R[hf.anchor] @ skel.pre_t[hf.shank]
-            p = int(skel.parent[hf.foot])
-            ankle_now = seg_t[p] + seg_R[p] @ skel.pre_t[hf.foot]
+            knee = joint_centre(skel, hf.shank, seg_R, seg_t)
+            ankle_now = joint_centre(skel, hf.foot, seg_R, seg_t)
             avail = ~taken
             avail[fl[fl >= 0]] = True
             got = find_foot(hf, knee, ankle_now, points, avail, pair_tol_mm=cfg.foot_tol_mm, reach_tol_mm=cfg.foot_tol_mm)
@@ -1090,8 +1096,7 @@ class Labeler:
             for o in tr.hanging_feet:
                 if o is hf or int(lab[o.markers].min()) >= 0:
                     continue
-                knee = seg_t[o.anchor] + seg_R[o.anchor] @ tr.skel.pre_t[o.shank]
-                if other_foot_fits(o, knee, pair, self.config.foot_tol_mm):
+                if other_foot_fits(o, joint_centre(tr.skel, o.shank, seg_R, seg_t), pair, self.config.foot_tol_mm):
                     return True
         return False
 

@@ -65,9 +65,8 @@ def hanging_feet(skel: Skeleton) -> list[HangingFoot]:
         between = np.flatnonzero(np.isin(seg, [shank, *chain])).astype(np.int64)
         if between.size == 0 or not (seg == anchor).any():
             continue
-        knee = seg_t[anchor] + seg_R[anchor] @ skel.pre_t[shank]
-        p = int(skel.parent[f])
-        ankle = seg_t[p] + seg_R[p] @ skel.pre_t[f]
+        knee = joint_centre(skel, shank, seg_R, seg_t)
+        ankle = joint_centre(skel, f, seg_R, seg_t)
         out.append(HangingFoot(
             foot=f, markers=fm, shank=shank, anchor=anchor, between=between,
             shank_len=float(np.linalg.norm(ankle - knee)),
@@ -76,6 +75,15 @@ def hanging_feet(skel: Skeleton) -> list[HangingFoot]:
             ankle_deg=np.array([_angle_deg(knee - ankle, mk[m] - ankle) for m in fm]),
             between_list=tuple(int(m) for m in between),
         ))
+    return out
+
+
+def joint_centre(skel: Skeleton, s: int, seg_R: FloatArray, seg_t: FloatArray) -> FloatArray:
+    """World position of segment ``s``'s joint centre (its joint frame's origin in its parent's
+    frame, ``pre_t``) for the segment poses (S, 3, 3), (S, 3): a shank's is the knee, a foot's the
+    ankle."""
+    p = int(skel.parent[s])
+    out: FloatArray = seg_t[p] + seg_R[p] @ skel.pre_t[s]
     return out
 
 
@@ -131,15 +139,15 @@ def find_foot(hf: HangingFoot, knee: FloatArray, near: FloatArray, points: Float
     it is nearer by ``margin_deg`` (RMS over the two) than every other; else None."""
     idx = np.flatnonzero(available)
     # a point farther from the knee than the shank and a marker's ankle distance together is out
-    far = hf.shank_len + float(hf.ankle_to.max()) + reach_tol_mm
-    idx = idx[np.linalg.norm(points[idx] - knee, axis=1) <= far]
+    reach = np.linalg.norm(points[idx] - knee, axis=1)
+    keep = reach <= hf.shank_len + float(hf.ankle_to.max()) + reach_tol_mm
+    idx, reach = idx[keep], reach[keep]
     if idx.size < 2 or idx.size > CLUSTER_MAX_POINTS:  # a cloud of thousands: not searched
         return None
     pts = points[idx]
     d = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2)
     ii, jj = np.nonzero(np.abs(d - hf.pair_mm) < pair_tol_mm)
     found: list[tuple[float, int, int, FloatArray]] = []
-    reach = np.linalg.norm(pts - knee, axis=1)
     for i, j in zip(ii.tolist(), jj.tolist(), strict=True):
         if i == j:
             continue

@@ -170,14 +170,14 @@ def test_a_lost_pelvis_is_found_by_its_rigid_cluster_far_from_where_the_fit_held
 
 
 def test_moving_a_free_root_leaves_its_free_children_and_turns_its_thighs_as_they_were() -> None:
-    """``boot.move_free_root`` on RoboSM: the pelvis moves by the transform; the Free-jointed
+    """``boot.move_free_segment`` on RoboSM: the pelvis moves by the transform; the Free-jointed
     thorax and head (and what hangs on them) stay where they are in the world; the Ball-jointed
     thighs keep their world orientation (the legs move with the hip centres, unturned)."""
     import numpy as np
 
     from vststream.geometry.rotations import helical_to_matrix
     from vststream.kinematics.forward import forward
-    from vststream.labeling.boot import move_free_root
+    from vststream.labeling.boot import move_free_segment
     from vststream.sim.models import load_model
 
     skel = load_model(str(shared_data("vst/cadop-pyCGM/RoboSM.vsk")))[0][1]
@@ -187,7 +187,7 @@ def test_moving_a_free_root_leaves_its_free_children_and_turns_its_thighs_as_the
     rot = helical_to_matrix(np.array([0.3, -0.5, 1.2]))
     trans = np.array([120.0, -40.0, 15.0])
     before = forward(skel, q)
-    after = forward(skel, move_free_root(skel, q, 0, rot, trans))
+    after = forward(skel, move_free_segment(skel, q, 0, rot, trans))
     r0, t0 = before.seg2world_R[0], before.seg2world_t[0]
     r1, t1 = after.seg2world_R[0], after.seg2world_t[0]
     np.testing.assert_allclose(r1[0], rot @ r0[0], atol=1e-12)
@@ -207,7 +207,7 @@ def test_a_pelvis_held_by_one_label_is_labeled_whole_and_leaves_the_thorax_where
     markers 190-300 mm off and in view. A lost pelvis is searched, a partly labeled one was not:
     it stayed so for 500 frames. A Free root held by one label is now audited as a Free child is
     (markers added to the one it has), and fit 2 starts from the pelvis moved onto its points with
-    the Free thorax left where it is (``boot.move_free_root``): carried with the pelvis, the
+    the Free thorax left where it is (``boot.move_free_segment``): carried with the pelvis, the
     thorax's markers were 190-440 mm off and the upper body was lost for 800 frames."""
     import numpy as np
 
@@ -304,4 +304,95 @@ def test_a_shank_seen_again_by_one_marker_finds_its_other_markers() -> None:
             if truth[m] >= 0 and lab[m] != truth[m]:
                 wrong.append((i, skel.marker_names[m]))
     assert not any(tib_seen)  # the episode is there (a change of the simulator shows)
+    assert wrong == []
+
+
+@pytest.mark.timeout(120)
+def test_a_thorax_booted_turned_round_while_hidden_is_found_at_its_neutral_pose_with_its_arms() -> None:
+    """Sample_SM twice, close together (stress-two, seed 2): one subject boots with its thorax
+    markers hidden and round 1 takes the other subject's LBHD as its LELB, so the fit turns the
+    Free-jointed thorax ~155 degrees round on the pelvis, with the arms hanging off it 0.2-1.2 m
+    away. When the thorax markers come back (frame 38) they were 150-460 mm from that prediction,
+    beyond the search's reach: thorax and arms unlabeled for 2 000 frames (73 % over the take).
+    A lost Free child with no cluster near its prediction is now looked for about its neutral
+    pose on the parent, its subtree at the reference state (found on frame 40), and a wrist pair
+    the arm's search then leaves exchanged is audited from the humerus's reference state too,
+    not the forearm's alone (``Labeler._audit_swaps``): from a humerus turned 150 degrees round,
+    both orders fitted wrongly and the exchanged one scored better."""
+    import numpy as np
+
+    from vststream.labeling.processor import FrameProcessor
+    from vststream.labeling.score import wanted_points
+    from vststream.sim import Simulator, preset
+    from vststream.sim.models import load_model
+
+    _, skel = load_model(str(shared_data("vst/cadop-pyCGM/Sample_SM.vsk")))[0]
+    sim = Simulator(skel, preset("stress-two", frames=80, seed=2))
+    first = sim.frame(0)
+    proc = FrameProcessor([(n, skel) for n in first.subject_names], rate_hz=240.0)
+    seg = skel.marker_segment
+    thorax = skel.segment_names.index("Thorax")
+    upper = np.flatnonzero(np.isin(seg, [skel.segment_names.index(n) for n in (
+        "Thorax", "LeftClavicle", "LeftHumerus", "LeftRadius", "LeftHand",
+        "RightClavicle", "RightHumerus", "RightRadius", "RightHand")]))
+    k = -1  # the labeler's subject on the simulator's subject 0 (which booted where is arbitrary)
+    turned = 0.0
+    wrong = []
+    for i in range(80):
+        f = sim.frame(i)
+        pf = proc.process(f.to_marker_frame())
+        if k < 0:
+            owners = [np.bincount(f.point_subject[lab[lab >= 0]].clip(0), minlength=2)[0] for lab in proc.last_labels]
+            k = int(np.argmax(owners))
+        truth = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)
+        lab = proc.last_labels[k]
+        if i == 30:  # the thorax as held from the boot, its markers hidden
+            rel = pf.subjects[k].seg2world_R[thorax].T @ f.subjects[0].seg2world_R[thorax]
+            turned = float(np.degrees(np.arccos(np.clip((np.trace(rel) - 1.0) / 2.0, -1.0, 1.0))))
+            assert (truth[seg == thorax] < 0).all()
+        if i >= 48:
+            wrong += [(i, skel.marker_names[m]) for m in upper if truth[m] >= 0 and lab[m] != truth[m]]
+    assert turned > 100.0, turned  # the episode is there (a change of the simulator or the boot shows)
+    assert wrong == []
+
+
+@pytest.mark.timeout(120)
+def test_a_head_booted_on_the_other_subjects_head_is_found_about_its_neutral_pose() -> None:
+    """RoboSM twice, close together (stress-two, seed 4): both subjects boot with their Free-jointed
+    heads on the same head, two markers each, so one subject's head is held ~1 m from its own
+    markers, all four in view. When it lost those labels (frame ~270) no cluster lay within
+    ``free_cluster_reach_mm`` of that prediction: the head stayed unlabeled to the end of the
+    take (89 % correct over 3 000 frames). A lost Free child with no cluster near its prediction
+    is now looked for about its neutral pose on its parent: from frame ~280 each subject labels
+    its own head."""
+    import numpy as np
+
+    from vststream.labeling.processor import FrameProcessor
+    from vststream.labeling.score import wanted_points
+    from vststream.sim import Simulator, preset
+    from vststream.sim.models import load_model
+
+    _, skel = load_model(str(shared_data("vst/cadop-pyCGM/RoboSM.vsk")))[0]
+    sim = Simulator(skel, preset("stress-two", frames=340, seed=4))
+    first = sim.frame(0)
+    proc = FrameProcessor([(n, skel) for n in first.subject_names], rate_hz=240.0)
+    head = skel.segment_names.index("Head")
+    hm = np.flatnonzero(skel.marker_segment == head)
+    owner = [0, 1]  # the simulator's subject each labeler subject tracks, by its labels
+    wrong = []
+    for i in range(340):
+        f = sim.frame(i)
+        pf = proc.process(f.to_marker_frame())
+        if i == 150:
+            owner = [int(np.bincount(f.point_subject[lab[lab >= 0]].clip(0), minlength=2).argmax()) for lab in proc.last_labels]
+            assert sorted(owner) == [0, 1]
+        if i == 200:  # the episode: both heads are on the same body, the other head ~1 m away
+            heads = [pf.subjects[k].seg2world_t[head] for k in range(2)]
+            assert np.linalg.norm(heads[0] - heads[1]) < 50.0
+            far = [float(np.linalg.norm(heads[k] - f.subjects[owner[k]].seg2world_t[head])) for k in range(2)]
+            assert max(far) > 500.0, far
+        if i >= 300:
+            for k in range(2):
+                truth = wanted_points(f.point_subject, f.point_marker, owner[k], skel.n_markers)
+                wrong += [(i, k, skel.marker_names[m]) for m in hm if truth[m] >= 0 and proc.last_labels[k][m] != truth[m]]
     assert wrong == []

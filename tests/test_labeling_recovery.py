@@ -170,12 +170,15 @@ def test_a_subject_stuck_in_a_partial_labeling_boots_again(real_robo: Skeleton) 
     behind on a slow machine). Seed 9 of that stream used to leave the subject with 18 of its 35
     markers labeled (thorax and arms) to the end, the other 17 in view and claimed by nobody, its
     pelvis placed by two markers; ``stuck_reinits`` was made for it. Since the wrist and foot audits
-    (``order_ties``, ``_turn_pairs``) that stream no longer gets there. Seed 38 reaches the stuck
-    state with its pelvis unlabeled too: the stuck rule boots it again (frame 759), 5 frames before
-    the root rule would have (``root_reinits``, frame 764 with the stuck rule off), and every marker
-    is right from then on. So the labels here do not depend on the stuck rule; its firing does.
+    (``order_ties``, ``_turn_pairs``) that stream no longer gets there, nor, since a lost or singly
+    labeled Free child is also looked for about its neutral pose (2026-12-25), does seed 38, which
+    took its place (every marker right, no boot). Seed 43 gets there: from about frame 570 RASI is
+    held on RPSI's point and the other 15 markers of the pelvis and legs are unlabeled, in view and
+    claimed by nobody. The stuck rule boots it again (frame 813) and every marker is right from
+    frame 826. With the stuck rule off no other rule fires (the pelvis is placed, by its one label)
+    and those 16 stay wrong to the end of the take; so here the labels depend on the stuck rule.
     It runs with the gap handling of before (``OLD_GAPS``), which got the stream there."""
-    proc, bad = _dropped_stream(real_robo, seed=38, until=1600, scored_from=1100, config=OLD_GAPS)
+    proc, bad = _dropped_stream(real_robo, seed=43, until=1600, scored_from=1100, config=OLD_GAPS)
     assert proc.stats["stuck_reinits"] >= 1 and proc.stats["root_reinits"] == 0
     assert bad == {}, bad
     assert proc.stats["errors"] == 0

@@ -117,32 +117,38 @@ def move_root(skel: Skeleton, q_ref: FloatArray, rot: FloatArray, trans: FloatAr
     return q
 
 
-def move_free_root(skel: Skeleton, q_ref: FloatArray, root: int, rot: FloatArray, trans: FloatArray) -> FloatArray:
-    """``q_ref`` with the Free root ``root`` moved rigidly by the world transform (rot, trans), its
-    Free-jointed children (pyCGM's Thorax, Head) left where they are in the world and its
-    Ball-jointed ones (the hips) turned as they were in the world.
+def move_free_segment(skel: Skeleton, q_ref: FloatArray, seg: int, rot: FloatArray, trans: FloatArray) -> FloatArray:
+    """``q_ref`` with the Free-jointed segment ``seg`` (a root, or a child such as pyCGM's Thorax)
+    moved rigidly in the world by (rot, trans), its parent unmoved, its Free-jointed children
+    (pyCGM's Thorax, Head under a pelvis) left where they are in the world and its Ball-jointed
+    ones (the hips, the clavicles) turned as they were in the world.
 
-    A child's state is relative to its parent: moved with the root alone, a thorax would be carried
-    as far as the pelvis is moved, and a turn of the pelvis would swing the legs with it."""
-    q = move_root_only(skel, q_ref, root, rot, trans)
-    kids = [c for c in range(skel.n_segments)
-            if int(skel.parent[c]) == root and int(skel.joint_type[c]) in (JointType.FREE, JointType.BALL)]
-    if not kids:
-        return q
+    A child's state is relative to its parent: moved with the segment alone, a thorax would be
+    carried as far as the pelvis is moved, and a turn of the pelvis would swing the legs with it."""
     p0 = forward(skel, q_ref)
-    r0 = p0.seg2world_R[0][root]
-    t0 = p0.seg2world_t[0][root]
+    r0 = p0.seg2world_R[0][seg]
+    t0 = p0.seg2world_t[0][seg]
+    q = q_ref.copy()
+    par = int(skel.parent[seg])
+    # the segment's joint frame in the world: its parent's frame (the world for a root) and pre
+    jr = skel.pre_R[seg] if par < 0 else p0.seg2world_R[0][par] @ skel.pre_R[seg]
+    o = skel.pre_t[seg] if par < 0 else p0.seg2world_t[0][par] + p0.seg2world_R[0][par] @ skel.pre_t[seg]
+    d0 = int(skel.dof_start[seg])
+    q[d0 : d0 + 3] = matrix_to_helical(jr.T @ rot @ jr @ helical_to_matrix(q_ref[d0 : d0 + 3]))
+    q[d0 + 3 : d0 + 6] = jr.T @ (rot @ (o + jr @ q_ref[d0 + 3 : d0 + 6]) + trans - o)
     r1 = rot @ r0
     t1 = rot @ t0 + trans
-    for c in kids:
+    for c in range(skel.n_segments):
+        if int(skel.parent[c]) != seg or int(skel.joint_type[c]) not in (JointType.FREE, JointType.BALL):
+            continue
         d0 = int(skel.dof_start[c])
         # the child's moved joint frame in the world (jacobian.nb_forward), kept
-        jr = r0 @ skel.pre_R[c]
-        jr1 = r1 @ skel.pre_R[c]
-        q[d0 : d0 + 3] = matrix_to_helical(jr1.T @ jr @ helical_to_matrix(q_ref[d0 : d0 + 3]))
+        jc = r0 @ skel.pre_R[c]
+        jc1 = r1 @ skel.pre_R[c]
+        q[d0 : d0 + 3] = matrix_to_helical(jc1.T @ jc @ helical_to_matrix(q_ref[d0 : d0 + 3]))
         if int(skel.joint_type[c]) == JointType.FREE:
-            o = t0 + r0 @ skel.pre_t[c] + jr @ q_ref[d0 + 3 : d0 + 6]
-            q[d0 + 3 : d0 + 6] = jr1.T @ (o - t1 - r1 @ skel.pre_t[c])
+            oc = t0 + r0 @ skel.pre_t[c] + jc @ q_ref[d0 + 3 : d0 + 6]
+            q[d0 + 3 : d0 + 6] = jc1.T @ (oc - t1 - r1 @ skel.pre_t[c])
     q[skel.dof_locked] = skel.dof_lock_value[skel.dof_locked]
     return q
 

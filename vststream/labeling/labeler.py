@@ -62,6 +62,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from vststream.kinematics.forward import forward
 from vststream.kinematics.tree import JointType, Skeleton
 from vststream.labeling.assign import CHI2_3_999, assign, kabsch
 from vststream.labeling.boot import (
@@ -70,7 +71,7 @@ from vststream.labeling.boot import (
     boot,
     free_root,
     free_roots,
-    move_free_root,
+    move_free_segment,
     warm_boot,
 )
 from vststream.labeling.chains import (
@@ -193,7 +194,7 @@ class LabelerConfig:
     #: unlabeled for 25 frames at a time, and the subject 45-75 % labeled for 3 s (88.5 % correct
     #: over the take, 99.3 % with this). Fit 2 then starts from the pelvis moved onto its points,
     #: the thorax and head left where they are and the thighs turned as they were
-    #: (``boot.move_free_root``): carried along with the pelvis, RoboSM's thorax (seed 1) ended
+    #: (``boot.move_free_segment``): carried along with the pelvis, RoboSM's thorax (seed 1) ended
     #: 190-440 mm off and was lost for 800 frames.
     root_cluster_search: bool = True
     #: A foot (two markers) under a hidden shank, its thigh posed, is searched about the knee
@@ -1001,15 +1002,17 @@ class Labeler:
     def _search_free_children(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray,
                               taken: BoolArray) -> FloatArray | None:
         """A lost Free-jointed child (pyCGM's Thorax, Head: no fixed joint centre) is found by a
-        rigid-cluster match of its markers near where the chain predicts it, and a partly labeled
-        one is audited (markers added, never moved); so is a Free root, audited only while one
-        label holds it (``LabelerConfig.root_cluster_search``). Returns, when a root was relabeled, the first
-        fit's state with that root moved onto its points (``boot.move_free_root``): fit 2 starts
-        there."""
+        rigid-cluster match of its markers near where the chain predicts it, or else near its
+        neutral pose on its parent; a partly labeled one is audited (markers added, never moved,
+        but a single label may be replaced by a match about the neutral pose);
+        so is a Free root, audited only while one label holds it
+        (``LabelerConfig.root_cluster_search``). Returns, when a root or a child found about its
+        neutral pose was relabeled, the first fit's state with that segment moved onto its points
+        (``boot.move_free_segment``): fit 2 starts there."""
         cfg = self.config
         model = np.asarray(fit.model_markers, dtype=np.float64)
         n_children = len(t.free_children)
-        q_root: FloatArray | None = None
+        q_out: FloatArray | None = None
         for g, (seg, sm) in enumerate(t.free_children + (t.root_clusters if cfg.root_cluster_search else [])):
             had = lab[sm].copy()
             n_had = int(np.count_nonzero(had >= 0))
@@ -1023,28 +1026,53 @@ class Labeler:
                 continue
             avail = ~taken
             avail[had[had >= 0]] = True
+            # the match is of the rigid shape alone; the prediction only bounds where it may be
             cands = cluster_match(model[sm], points, avail, tol_mm=cfg.free_cluster_tol_mm, max_results=4)
-            best = None
-            for n_m, _, cl in cands:
-                ok = cl >= 0
-                if audit and (n_m <= n_had or not np.array_equal(cl[had >= 0], had[had >= 0])):
-                    continue  # an audit only adds markers to the labels it has
-                d = float(np.mean(np.linalg.norm(points[cl[ok]] - model[sm][ok], axis=1)))
-                if d <= cfg.free_cluster_reach_mm and (best is None or (n_m, -d) > (best[0], -best[1])):
-                    best = (n_m, d, cl)
+            if not cands:
+                continue
+            q_from = np.asarray(fit.q if q_out is None else q_out, dtype=np.float64)
+            pred = model[sm]
+            best = self._nearest_cluster(cands, points, pred, had if audit else None)
+            moved = g >= n_children
+            if best is None and (lost or (audit and n_had == 1)) and g < n_children:
+                # held far off (turned round, carried away by wrong labels on its chain while none
+                # of its own was seen): looked for about its neutral pose on the parent, with what
+                # hangs on it (arms posed off a turned thorax) at their reference state too. So is
+                # one held by a single label that no match near the prediction keeps: that label
+                # may be on another marker's point (a thorax turned round, CLAV on C7's point)
+                q_from = q_from.copy()
+                sub = t.subtree_dofs[seg]
+                q_from[sub] = t.q_zero[sub]
+                pred = forward(t.skel, q_from).markers[0][sm]
+                best = self._nearest_cluster(cands, points, pred, None)
+                moved = True
             if best is None:
                 continue
-            cl = best[2]
             taken[had[had >= 0]] = False
-            lab[sm] = cl
-            taken[cl[cl >= 0]] = True
+            lab[sm] = best
+            taken[best[best >= 0]] = True
             self.stats["segment_searches_found"] += 1
-            if g >= n_children:
-                ok = cl >= 0
-                rot, tr = kabsch(model[sm][ok], points[cl[ok]])
-                q_root = move_free_root(t.skel, np.asarray(fit.q if q_root is None else q_root, dtype=np.float64),
-                                        seg, rot, tr)
-        return q_root
+            if moved:
+                ok = best >= 0
+                rot, tr = kabsch(pred[ok], points[best[ok]])
+                q_out = move_free_segment(t.skel, q_from, seg, rot, tr)
+        return q_out
+
+    def _nearest_cluster(self, cands: list[tuple[int, float, IntArray]], points: FloatArray, pred: FloatArray,
+                         had: IntArray | None) -> IntArray | None:
+        """Of ``cluster_match``'s labelings, the one with the most markers (then the nearest) whose
+        points lie within ``free_cluster_reach_mm`` (mean) of ``pred``; with ``had`` (an audit)
+        only one that keeps those labels and adds to them."""
+        best: tuple[int, float, IntArray] | None = None
+        n_had = 0 if had is None else int(np.count_nonzero(had >= 0))
+        for n_m, _, cl in cands:
+            ok = cl >= 0
+            if had is not None and (n_m <= n_had or not np.array_equal(cl[had >= 0], had[had >= 0])):
+                continue  # an audit only adds markers to the labels it has
+            d = float(np.mean(np.linalg.norm(points[cl[ok]] - pred[ok], axis=1)))
+            if d <= self.config.free_cluster_reach_mm and (best is None or (n_m, -d) > (best[0], -best[1])):
+                best = (n_m, d, cl)
+        return None if best is None else best[2]
 
     def _search_hanging_feet(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray, taken: BoolArray,
                              others: Sequence[tuple[_Track, Any, IntArray]] = ()) -> FloatArray | None:
@@ -1405,9 +1433,11 @@ class Labeler:
         test or the residuals: a half turn of the segment swaps them. While both are labeled (right
         after a chain search placed them; else every ``swap_audit_every`` frames, staggered, and when
         both come back, but only if the current fit turns the pair's joints ``swap_doubt_sd2`` or more
-        from their mean) both labelings are fitted from the segment's reference state and scored like
-        chain hypotheses (``chains.score_labels``: residuals plus the joint prior); the exchange
-        replaces the current one when it scores better by ``chain_margin_mm2``. One pair per frame.
+        from their mean) both labelings are fitted from the segment's reference state, and from its
+        parent's unless that is a Free body, and scored like chain hypotheses
+        (``chains.score_labels``: residuals plus the joint prior), each by its better start; the
+        exchange replaces the current one when it scores better by ``chain_margin_mm2``. One pair
+        per frame.
         A periodic audit that keeps the labels doubles the pair's period (to
         ``swap_audit_max_every``) until a marker of the pair is unlabeled or the pair exchanged.
         A two-marker group's pair (``_turn_pairs``) is audited the same way, at ``turn_doubt_sd2``."""
@@ -1433,16 +1463,32 @@ class Labeler:
             mk = np.array([a, b], dtype=np.int64)
             it = cfg.swap_iterations
             # both labelings are fitted from the segment (and what hangs on it) at its reference
-            # state: from the current pose the other one would need a half turn the fit cannot make
-            q0 = q_now.copy()
-            sub = t.subtree_dofs[int(segs[0])]
-            q0[sub] = t.q_zero[sub]
-            cur = self._fit_labels(t, lab, points, q0, it)
+            # state: from the current pose the other one would need a half turn the fit cannot make.
+            # Right after a search placed the pair, if the better of the two still leaves the pair's
+            # joints in doubt, from its parent's too (a humerus held turned half round: neither
+            # order fits from the forearm's alone); each labeling scores its better start. Not on
+            # the periodic audits: an arm held out (a static pose) would pay two more fits each time
             lab2 = lab.copy()
             lab2[a], lab2[b] = lab[b], lab[a]
-            alt = self._fit_labels(t, lab2, points, q0, it)
-            s_cur = score_labels(cur, lab, mk, cfg.chain, prior)
-            s_alt = score_labels(alt, lab2, mk, cfg.chain, prior)
+            s_cur = s_alt = np.inf
+            cur: Any = None
+            alt: Any = None
+            tops = [int(segs[0])] + [int(p) for p in segs[1:] if placed and int(t.skel.joint_type[p]) != JointType.FREE
+                                     and int(t.skel.parent[p]) >= 0]  # never a whole Free body's subtree
+            for n_top, top in enumerate(tops):
+                if n_top and prior_cost(cur if s_cur <= s_alt else alt, prior, cfg.chain) < doubt * cfg.chain.prior_mm2:
+                    break
+                q0 = q_now.copy()
+                sub = t.subtree_dofs[top]
+                q0[sub] = t.q_zero[sub]
+                f_cur = self._fit_labels(t, lab, points, q0, it)
+                f_alt = self._fit_labels(t, lab2, points, q0, it)
+                s_c = score_labels(f_cur, lab, mk, cfg.chain, prior)
+                s_a = score_labels(f_alt, lab2, mk, cfg.chain, prior)
+                if s_c < s_cur:
+                    s_cur, cur = s_c, f_cur
+                if s_a < s_alt:
+                    s_alt, alt = s_a, f_alt
             self._chain_ns += time.perf_counter_ns() - ts
             if s_alt < s_cur - cfg.chain_margin_mm2:
                 lab[a], lab[b] = lab2[a], lab2[b]
@@ -1453,7 +1499,7 @@ class Labeler:
                 return np.asarray(alt.q, dtype=np.float64)
             if not placed:
                 # the labels held: this pair's next periodic audit waits twice as long (a forearm
-                # that sits turned, as in a static pose, would otherwise cost two long fits
+                # that sits turned, as in a static pose, would otherwise cost its long fits
                 # every swap_audit_every frames)
                 period = min(2 * max(int(t.swap_period[k]), cfg.swap_audit_every), max(cfg.swap_audit_max_every, 1))
                 t.swap_period[k] = period

@@ -1,7 +1,7 @@
 """Recovery of a real subject file's subject from a stream with frames dropped (issue 4, "zero
 unrecovered losses"), one line per seed.
 
-    python benchmarks/bench_recovery.py [--seeds 0:30] [--model RoboSM.vsk] [--after-boots]
+    python benchmarks/bench_recovery.py [--seeds 0:30] [--model RoboSM.vsk] [--after-boots] [--old-gaps]
 
 The simulator walks the cadop-pyCGM RoboSM subject (a PiG subject file: Thorax and Head joined to
 the Pelvis by Free joints; ``../shared/data``), 1 mm noise, no occlusion, no ghosts, at 240 Hz.
@@ -14,6 +14,11 @@ its re-initialisations.
 ``--after-boots`` drops frames as a daemon on a slow machine does instead: after every boot
 attempt the next 30-90 frames (a boot of 125-375 ms, the frames meanwhile dropped: latest wins),
 over 12 s, scored over the last 2 s (frames 2 400-2 880).
+
+``--old-gaps`` runs the labeler with the gap handling of 2026-12-24 and before (poses held after
+a gap of more than 8 frames, no warm boot, an unseen pelvis held still: the tests' ``OLD_GAPS``).
+Today's gap handling recovers every seed without a re-initialisation, so this is the stress that
+still reaches wrong states: what the labeler's searches and rules get out of, and what they do not.
 """
 
 from __future__ import annotations
@@ -27,6 +32,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from vststream.kinematics.tree import Skeleton  # noqa: E402
+from vststream.labeling.labeler import LabelerConfig  # noqa: E402
 from vststream.labeling.processor import FrameProcessor  # noqa: E402
 from vststream.labeling.score import wanted_points  # noqa: E402
 from vststream.sim import SimConfig, Simulator, load_model  # noqa: E402
@@ -34,11 +41,16 @@ from vststream.sim import SimConfig, Simulator, load_model  # noqa: E402
 DATA = ROOT.parent / "shared" / "data"
 
 
-def run(pairs: list, seed: int, after_boots: bool = False) -> tuple[float, int, int, float, dict[str, int]]:
+#: ``--old-gaps``: the gap handling of 2026-12-24 and before (tests/test_labeling_recovery.py's OLD_GAPS)
+OLD_GAPS = LabelerConfig(max_gap_s=8 / 240.0, gap_boot=False, root_velocity=False)
+
+
+def run(pairs: list[tuple[str, Skeleton]], seed: int, after_boots: bool = False,
+        config: LabelerConfig | None = None) -> tuple[float, int, int, float, dict[str, int]]:
     skel = pairs[0][1]
     sim = Simulator(pairs, SimConfig(scenario="walk", rate_hz=240.0, noise_mm=1.0, occlusion=0.0, ghosts=0, seed=seed))
     rng = np.random.default_rng(seed)
-    proc = FrameProcessor(pairs, rate_hz=240.0)
+    proc = FrameProcessor(pairs, rate_hz=240.0, config=config)
     q: list[float] = []
     n_lab: list[int] = []
     n_right: list[int] = []
@@ -69,6 +81,7 @@ def main() -> int:
     ap.add_argument("--seeds", default="0:30", help="A:B, half open")
     ap.add_argument("--model", default="RoboSM.vsk", help="a subject file of ../shared/data/vst/cadop-pyCGM")
     ap.add_argument("--after-boots", action="store_true", help="drop 30-90 frames after every boot attempt instead")
+    ap.add_argument("--old-gaps", action="store_true", help="the gap handling of 2026-12-24 and before (a stress)")
     args = ap.parse_args()
     path = DATA / "vst" / "cadop-pyCGM" / args.model
     if not path.is_file():
@@ -80,12 +93,13 @@ def main() -> int:
     if args.after_boots:
         print(f"{args.model}: {n} markers; frames 2400-2880, 30-90 frames dropped after every boot attempt")
     else:
-        print(f"{args.model}: {n} markers; frames 1100-1600 after drops in frames 60-600")
+        print(f"{args.model}: {n} markers; frames 1100-1600 after drops in frames 60-600"
+              + (" (the gap handling of 2026-12-24)" if args.old_gaps else ""))
     print("seed | quality median | labeled (fewest) | right (fewest) | right % | re-initialisations")
     full = 0
     pcts = []
     for seed in range(a, b):
-        qm, lab, right, pct, counts = run(pairs, seed, args.after_boots)
+        qm, lab, right, pct, counts = run(pairs, seed, args.after_boots, OLD_GAPS if args.old_gaps else None)
         full += right == n
         pcts.append(pct)
         print(f"{seed:4d} | {qm:14.2f} | {lab:16d} | {right:14d} | {pct:7.2f} | {counts}")

@@ -364,7 +364,57 @@ def test_a_head_booted_on_the_other_subjects_head_is_found_about_its_neutral_pos
     ``free_cluster_reach_mm`` of that prediction: the head stayed unlabeled to the end of the
     take (89 % correct over 3 000 frames). A lost Free child with no cluster near its prediction
     is now looked for about its neutral pose on its parent: from frame ~280 each subject labels
-    its own head."""
+    its own head. Since a head held that far from its neck is re-matched while still labeled
+    (``free_far_mm``) the boot's crossing is undone within the boot window, so the episode is
+    run with that rule off; with it on, each head is right from frame 120."""
+    import numpy as np
+
+    from vststream.labeling.labeler import LabelerConfig
+    from vststream.labeling.processor import FrameProcessor
+    from vststream.labeling.score import wanted_points
+    from vststream.sim import Simulator, preset
+    from vststream.sim.models import load_model
+
+    _, skel = load_model(str(shared_data("vst/cadop-pyCGM/RoboSM.vsk")))[0]
+    head = skel.segment_names.index("Head")
+    hm = np.flatnonzero(skel.marker_segment == head)
+    for far_rule in (False, True):
+        sim = Simulator(skel, preset("stress-two", frames=340, seed=4))
+        first = sim.frame(0)
+        config = None if far_rule else LabelerConfig(free_far_mm=float("inf"))
+        proc = FrameProcessor([(n, skel) for n in first.subject_names], rate_hz=240.0, config=config)
+        owner = [0, 1]  # the simulator's subject each labeler subject tracks, by its labels
+        wrong = []
+        for i in range(340):
+            f = sim.frame(i)
+            pf = proc.process(f.to_marker_frame())
+            if i == 120:
+                owner = [int(np.bincount(f.point_subject[lab[lab >= 0]].clip(0), minlength=2).argmax())
+                         for lab in proc.last_labels]
+                assert sorted(owner) == [0, 1]
+            if i == 200 and not far_rule:  # the episode: both heads on the same body, the other ~1 m away
+                heads = [pf.subjects[k].seg2world_t[head] for k in range(2)]
+                assert np.linalg.norm(heads[0] - heads[1]) < 50.0
+                far = [float(np.linalg.norm(heads[k] - f.subjects[owner[k]].seg2world_t[head])) for k in range(2)]
+                assert max(far) > 500.0, far
+            if i >= (120 if far_rule else 300):
+                for k in range(2):
+                    truth = wanted_points(f.point_subject, f.point_marker, owner[k], skel.n_markers)
+                    wrong += [(i, k, skel.marker_names[m]) for m in hm
+                              if truth[m] >= 0 and proc.last_labels[k][m] != truth[m]]
+        assert wrong == [], (far_rule, wrong[:5])
+        assert (proc.stats["free_far"] >= 1) == far_rule
+
+
+@pytest.mark.timeout(120)
+def test_a_head_booted_on_the_other_subjects_head_is_moved_back_to_its_own_neck() -> None:
+    """Sample_SM twice, close together (stress-two, seed 4): one subject boots with its head on the
+    other body's four head markers, the other with its head unlabeled. A Free joint's translation
+    has an SD of 1 m in the files, so nothing in the fit holds the head near its neck; it stayed
+    there ~320 frames (0.75 % of that subject's labels wrong over 3 000 frames). A labeled Free
+    child held more than ``free_far_mm`` from its neutral place on its parent is now re-matched
+    about its neutral pose (``LabelerConfig.free_far_mm``): each subject wears its own head
+    within the boot window."""
     import numpy as np
 
     from vststream.labeling.processor import FrameProcessor
@@ -372,27 +422,25 @@ def test_a_head_booted_on_the_other_subjects_head_is_found_about_its_neutral_pos
     from vststream.sim import Simulator, preset
     from vststream.sim.models import load_model
 
-    _, skel = load_model(str(shared_data("vst/cadop-pyCGM/RoboSM.vsk")))[0]
-    sim = Simulator(skel, preset("stress-two", frames=340, seed=4))
+    _, skel = load_model(str(shared_data("vst/cadop-pyCGM/Sample_SM.vsk")))[0]
+    sim = Simulator(skel, preset("stress-two", frames=80, seed=4))
     first = sim.frame(0)
     proc = FrameProcessor([(n, skel) for n in first.subject_names], rate_hz=240.0)
-    head = skel.segment_names.index("Head")
-    hm = np.flatnonzero(skel.marker_segment == head)
-    owner = [0, 1]  # the simulator's subject each labeler subject tracks, by its labels
+    hm = np.flatnonzero(skel.marker_segment == skel.segment_names.index("Head"))
+    crossed = False
     wrong = []
-    for i in range(340):
+    for i in range(80):
         f = sim.frame(i)
-        pf = proc.process(f.to_marker_frame())
-        if i == 150:
-            owner = [int(np.bincount(f.point_subject[lab[lab >= 0]].clip(0), minlength=2).argmax()) for lab in proc.last_labels]
-            assert sorted(owner) == [0, 1]
-        if i == 200:  # the episode: both heads are on the same body, the other head ~1 m away
-            heads = [pf.subjects[k].seg2world_t[head] for k in range(2)]
-            assert np.linalg.norm(heads[0] - heads[1]) < 50.0
-            far = [float(np.linalg.norm(heads[k] - f.subjects[owner[k]].seg2world_t[head])) for k in range(2)]
-            assert max(far) > 500.0, far
-        if i >= 300:
-            for k in range(2):
-                truth = wanted_points(f.point_subject, f.point_marker, owner[k], skel.n_markers)
-                wrong += [(i, k, skel.marker_names[m]) for m in hm if truth[m] >= 0 and proc.last_labels[k][m] != truth[m]]
+        proc.process(f.to_marker_frame())
+        for lab in proc.last_labels:
+            owners = f.point_subject[lab[lab >= 0]]
+            body = int(np.bincount(owners[owners >= 0]).argmax())
+            heads = f.point_subject[lab[hm][lab[hm] >= 0]]
+            if i == 0:
+                crossed |= heads.size >= 3 and bool((heads != body).all())
+            if i >= 40:
+                truth = wanted_points(f.point_subject, f.point_marker, body, skel.n_markers)
+                wrong += [(i, skel.marker_names[m]) for m in hm if truth[m] >= 0 and lab[m] != truth[m]]
+    assert crossed  # the episode is there (a change of the simulator or the boot shows)
+    assert proc.stats["free_far"] >= 1
     assert wrong == []

@@ -210,6 +210,15 @@ class LabelerConfig:
     free_flip_accept_deg: float = 60.0
     free_flip_every: int = 6
     flip_fit_iterations: int = 30
+    #: ... and one held more than free_far_mm from its neutral place on its parent (the files give
+    #: a Free joint's translation an SD of 1 m: no prior holds it) is re-matched about its neutral
+    #: pose on the same frames; a rigid labeling of unclaimed points within free_cluster_reach_mm
+    #: of it, with at least as many markers, replaces its labels. Two subjects close together can
+    #: boot with one's head on the other's head (~1 m off), and no residual or gate ever tells
+    #: (Sample_SM stress-two seed 4: 200 frames wrong, then unlabeled and held there to the end).
+    #: pyCGM's Head hangs off the Pelvis: a trunk bent 45° moves it ~500 mm from neutral, and a
+    #: right labeling of 59993's static trial holds it 250-400 mm off (nothing is replaced there).
+    free_far_mm: float = 500.0
     #: a one-marker segment is re-acquired by the search only this close to its prediction (mm).
     single_search_mm: float = 60.0
     #: rigidity tolerance (mm) for a re-acquired marker against labeled markers of its segment.
@@ -546,6 +555,7 @@ class Labeler:
             "absurd_points": 0,
             "segment_searches_found": 0,
             "free_flips": 0,
+            "free_far": 0,
             "rigid_drops": 0,
             "audit_relabels": 0,
             "lone_labels_taken": 0,
@@ -844,8 +854,12 @@ class Labeler:
                     q_root = self._search_free_children(self.tracks[i], labels[i], fits1[i], points, taken)
                     if q_root is not None:
                         chain_q[i] = q_root
-                    if self._check_free_flips(self.tracks[i], labels[i], fits1[i], points, taken):
+                    flip, q_far = self._check_free_flips(self.tracks[i], labels[i], fits1[i], points, taken,
+                                                         chain_q.get(i))
+                    if flip:
                         flipped.add(i)
+                    if q_far is not None:
+                        chain_q[i] = q_far
                 self._search_lost_segments(self.tracks[i], labels[i], fits1[i], points, taken)
                 if self.tracks[i].hanging_feet:
                     others = [(self.tracks[j], fits1[j], labels[j]) for j in tracked if j != i]
@@ -1138,22 +1152,39 @@ class Labeler:
         cos = (float(np.trace(rel)) - 1.0) / 2.0
         return float(np.degrees(np.arccos(min(1.0, max(-1.0, cos)))))
 
-    def _check_free_flips(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray, taken: BoolArray) -> bool:
+    def _check_free_flips(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray, taken: BoolArray,
+                          q_from: FloatArray | None = None) -> tuple[bool, FloatArray | None]:
         """A Free-jointed child (pyCGM's Head, Thorax) has no joint limit in the fit, so a labeling
         of its near-symmetric marker layout turned round (front markers on the back ones) fits as
         well as the right one and never breaks a gate. A body does not turn a head or a thorax
         round on its parent: a labeled child turned more than ``free_flip_deg`` from its neutral
         orientation relative to its parent is re-matched (rigid cluster) and the labeling with as
         many markers nearest to neutral is taken when it is within ``free_flip_accept_deg``.
-        Returns whether a labeling was replaced (fit 2 then runs ``flip_fit_iterations``)."""
+        A labeled child held more than ``free_far_mm`` from its neutral place on its parent (on
+        another body's points) is re-matched about its neutral pose (``_free_far``).
+        Returns whether a labeling was replaced (fit 2 then runs ``flip_fit_iterations``) and, when
+        a child held far off was moved, the state fit 2 starts from (``q_from`` or the first fit's,
+        with that child moved onto its points)."""
         cfg = self.config
         changed = False
+        q_out: FloatArray | None = None
         seg_R = np.asarray(fit.seg2world_R, dtype=np.float64)
+        q_fit = np.asarray(fit.q, dtype=np.float64)
         for g, (c, sm) in enumerate(t.free_children):
             if self._frame_index >= t.eager_until and (self._frame_index + g) % max(cfg.free_flip_every, 1) != 0:
                 continue
             had = lab[sm].copy()
             n_had = int((had >= 0).sum())
+            if n_had == 0:
+                continue
+            d0 = int(t.skel.dof_start[c])
+            if float(np.linalg.norm(q_fit[d0 + 3 : d0 + 6] - t.q_zero[d0 + 3 : d0 + 6])) > cfg.free_far_mm:
+                q_base = q_out if q_out is not None else q_from if q_from is not None else q_fit
+                q_new = self._free_far(t, c, sm, lab, had, points, taken, q_base)
+                if q_new is not None:
+                    q_out = q_new
+                    changed = True
+                    continue
             if n_had < 3:
                 continue
             parent_R = seg_R[int(t.skel.parent[c])]
@@ -1176,7 +1207,36 @@ class Labeler:
             taken[best[1][best[1] >= 0]] = True
             self.stats["free_flips"] += 1
             changed = True
-        return changed
+        return changed, q_out
+
+    def _free_far(self, t: _Track, seg: int, sm: IntArray, lab: IntArray, had: IntArray, points: FloatArray,
+                  taken: BoolArray, q_from: FloatArray) -> FloatArray | None:
+        """The Free child ``seg`` held far from its parent: a rigid labeling of its markers with at
+        least as many as it has, within ``free_cluster_reach_mm`` of its neutral pose on the parent
+        (its subtree at the reference state), replaces its labels. Returns the state fit 2 starts
+        from (``boot.move_free_segment``), or None when none was found."""
+        cfg = self.config
+        avail = ~taken
+        avail[had[had >= 0]] = True
+        n_had = int((had >= 0).sum())
+        cands = [c for c in cluster_match(t.skel.marker_local[sm], points, avail, tol_mm=cfg.free_cluster_tol_mm,
+                                          max_results=4) if c[0] >= n_had]
+        if not cands:
+            return None
+        q0 = q_from.copy()
+        sub = t.subtree_dofs[seg]
+        q0[sub] = t.q_zero[sub]
+        pred = forward(t.skel, q0).markers[0][sm]
+        best = self._nearest_cluster(cands, points, pred, None)
+        if best is None or np.array_equal(best, had):
+            return None
+        taken[had[had >= 0]] = False
+        lab[sm] = best
+        taken[best[best >= 0]] = True
+        self.stats["free_far"] += 1
+        ok = best >= 0
+        rot, tr = kabsch(pred[ok], points[best[ok]])
+        return move_free_segment(t.skel, q0, seg, rot, tr)
 
     def _search_lost_segments(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray, taken: BoolArray) -> None:
         """Search lost groups (every frame) and audit partly labeled ones (every ``audit_frames``,

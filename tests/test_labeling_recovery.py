@@ -177,8 +177,11 @@ def test_a_subject_stuck_in_a_partial_labeling_boots_again(real_robo: Skeleton) 
     claimed by nobody. The stuck rule boots it again (frame 813) and every marker is right from
     frame 826. With the stuck rule off no other rule fires (the pelvis is placed, by its one label)
     and those 16 stay wrong to the end of the take; so here the labels depend on the stuck rule.
-    It runs with the gap handling of before (``OLD_GAPS``), which got the stream there."""
-    proc, bad = _dropped_stream(real_robo, seed=43, until=1600, scored_from=1100, config=OLD_GAPS)
+    It runs with the gap handling of before (``OLD_GAPS``), which got the stream there, and without
+    ``root_single_label_match``: with it the pelvis's one wrong label is replaced by its cluster
+    and the stream does not get there (every marker right from frame 583, without another boot)."""
+    proc, bad = _dropped_stream(real_robo, seed=43, until=1600, scored_from=1100,
+                                config=dataclasses.replace(OLD_GAPS, root_single_label_match=False))
     assert proc.stats["stuck_reinits"] >= 1 and proc.stats["root_reinits"] == 0
     assert bad == {}, bad
     assert proc.stats["errors"] == 0

@@ -197,6 +197,12 @@ class LabelerConfig:
     #: (``boot.move_free_segment``): carried along with the pelvis, RoboSM's thorax (seed 1) ended
     #: 190-440 mm off and was lost for 800 frames.
     root_cluster_search: bool = True
+    #: ... and a root held by its one label, when no cluster near the prediction keeps that label,
+    #: takes a whole cluster there that does not: the label may be on another marker's point
+    #: (RASI on RPSI's, the rest of the pelvis unlabeled: too few markers unlabeled for
+    #: ``stuck_reinit_s``). Under the old gap handling (``bench_recovery.py --old-gaps``) every
+    #: marker is right in 117 of 120 seeds with it, 115 without.
+    root_single_label_match: bool = True
     #: A foot (two markers) under a hidden shank, its thigh posed, is searched about the knee
     #: (``limbs.py``): two free points at the foot's pair distance that admit an ankle centre at
     #: the shank's length from the knee, within foot_tol_mm. Of several such pairs (the same two
@@ -1060,6 +1066,13 @@ class Labeler:
                 pred = forward(t.skel, q_from).markers[0][sm]
                 best = self._nearest_cluster(cands, points, pred, None)
                 moved = True
+            elif best is None and audit and g >= n_children and cfg.root_single_label_match:
+                # a root held by its one label: that label may be on another marker's point (RASI
+                # on RPSI's), the fit turned about it; a whole cluster near the prediction that
+                # does not keep it replaces it
+                best = self._nearest_cluster(cands, points, pred, None)
+                if best is not None and int(np.count_nonzero(best >= 0)) <= n_had:
+                    best = None
             if best is None:
                 continue
             taken[had[had >= 0]] = False

@@ -1026,7 +1026,8 @@ class Labeler:
         neutral pose on its parent; a partly labeled one is audited (markers added, never moved,
         but a single label may be replaced by a match about the neutral pose);
         so is a Free root, audited only while one label holds it
-        (``LabelerConfig.root_cluster_search``). Returns, when a root or a child found about its
+        (``LabelerConfig.root_cluster_search``), whose label a whole cluster near the prediction
+        may replace (``root_single_label_match``). Returns, when a root or a child found about its
         neutral pose was relabeled, the first fit's state with that segment moved onto its points
         (``boot.move_free_segment``): fit 2 starts there."""
         cfg = self.config

@@ -444,3 +444,53 @@ def test_a_head_booted_on_the_other_subjects_head_is_moved_back_to_its_own_neck(
     assert crossed  # the episode is there (a change of the simulator or the boot shows)
     assert proc.stats["free_far"] >= 1
     assert wrong == []
+
+
+@pytest.mark.timeout(120)
+def test_an_elbow_seen_again_far_from_where_the_fit_held_it_is_labeled() -> None:
+    """Sample_SM twice, close together (stress-two, seed 4): RELB, the humerus's only marker, is
+    hidden, and the joint prior and the chain hold the humerus where its elbow marker comes out
+    60-85 mm from the point when it is seen again (frame 1379). A one-marker segment was searched
+    within ``single_search_mm`` (60 mm) of its prediction only: RELB stayed unlabeled for 70 frames
+    here and 276 later. Once its marker has been unseen for ``long_lost_frames`` it is searched
+    within ``single_search_far_mm`` (its parent or the parent's parent labeled: RSHO is back on
+    frame 1 385, the thorax labeled throughout), and fit 2 then runs long (two iterations left the humerus short
+    of its point and the forearm off its wrist markers, and the rejection dropped RELB again)."""
+    import numpy as np
+
+    from vststream.labeling.processor import FrameProcessor
+    from vststream.labeling.score import wanted_points
+    from vststream.sim import Simulator, preset
+    from vststream.sim.models import load_model
+
+    _, skel = load_model(str(shared_data("vst/cadop-pyCGM/Sample_SM.vsk")))[0]
+    sim = Simulator(skel, preset("stress-two", frames=1400, seed=4))
+    first = sim.frame(0)
+    proc = FrameProcessor([(n, skel) for n in first.subject_names], rate_hz=240.0)
+    elb = skel.marker_names.index("RELB")
+    body: list[int] = []
+    hidden = []
+    far = []
+    wrong = []
+    held = np.zeros((skel.n_markers, 3))
+    for i in range(1400):
+        f = sim.frame(i)
+        proc.process(f.to_marker_frame())
+        if i == 120:  # the same model twice: which body each subject booted on
+            for lab in proc.last_labels:
+                owners = f.point_subject[lab[lab >= 0]]
+                body.append(int(np.bincount(owners[owners >= 0]).argmax()))
+        if i < 1370:
+            continue
+        # the subject on body 0 (its RELB is the one hidden to frame 1378)
+        k = body.index(0)
+        truth = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)
+        if i == 1379:  # the fit of frame 1378 against the point of 1379
+            far.append(float(np.linalg.norm(held[elb] - f.points[truth[elb]])))
+        if i < 1379:
+            hidden.append(truth[elb] < 0)
+            held = np.asarray(proc._labeler.tracks[k].fit.model_markers)
+        if i >= 1385 and proc.last_labels[k][elb] != truth[elb]:
+            wrong.append(i)
+    assert all(hidden) and far and far[0] > 60.0, far  # the episode is there (a change of the simulator shows)
+    assert wrong == [], wrong[:5]

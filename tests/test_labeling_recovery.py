@@ -295,3 +295,37 @@ def test_two_subjects_of_one_model_keep_their_identities_through_the_gaps(demo: 
     assert min(wrong.values()) == 0, wrong
     assert proc.stats["gap_boots_found"] >= 2
     assert proc.stats["errors"] == 0
+
+
+def test_a_finger_under_a_lost_forearm_is_not_searched_far(demo: Skeleton) -> None:
+    """The demo under 30 % occlusion (stress-occlusion, seed 1): the right arm is unlabeled from
+    frame ~2 740, RFIN hidden for 60 frames, while RWRA is in view. ``single_search_far_mm`` lets a
+    one-marker segment unseen for long be searched 120 mm from its prediction (an elbow the fit held
+    off, ``test_labeling_real.py``); without the parent condition it took RWRA's point for RFIN on
+    frame 2 777 (the only point on the hand's shell), and the fit pulled the arm onto it: RUPA,
+    RELB, RFRM, RWRA and RWRB missed on frames 2 781-2 812. The far bound applies only when the
+    segment's parent or the parent's parent has a marker labeled (its joint centre placed)."""
+    from vststream.sim import preset
+
+    sim = Simulator(demo, preset("stress-occlusion", frames=2815, seed=1))
+    proc = FrameProcessor([("demo", demo)], rate_hz=RATE_HZ)
+    names = demo.marker_names
+    fin = names.index("RFIN")
+    arm = [names.index(n) for n in ("RUPA", "RELB", "RFRM", "RWRA", "RWRB")]
+    hidden = []
+    wrong = []
+    for i in range(2815):
+        f = sim.frame(i)
+        proc.process(f.to_marker_frame())
+        if i < 2760:
+            continue
+        want = wanted_points(f.point_subject, f.point_marker, 0, demo.n_markers)
+        lab = proc.last_labels[0]
+        if 2774 <= i < 2790:
+            hidden.append(want[fin] < 0 and want[names.index("RWRA")] >= 0)
+        if lab[fin] >= 0 and lab[fin] != want[fin]:
+            wrong.append((i, "RFIN"))
+        if i >= 2800:
+            wrong += [(i, names[m]) for m in arm if want[m] >= 0 and lab[m] != want[m]]
+    assert all(hidden)  # the episode is there (a change of the simulator shows)
+    assert wrong == [], wrong[:5]

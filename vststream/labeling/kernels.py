@@ -1355,8 +1355,8 @@ def nb_search_lost_segments(
     dof_count: IntArray, determined: BoolArray, points: FloatArray, lab: IntArray, taken: BoolArray, miss: IntArray,
     pose_doubt: BoolArray,
     frame_index: int, reacq_after_frames: int, long_lost_frames: int, long_lost_every: int, audit_frames: int,
-    eager: bool, tol_mm: float, cos_min: float, single_max_mm: float, max_candidates: int, max_combinations: int,
-    distinct_ratio: float, chiral_min: float, swap_partner: IntArray, order_tie: BoolArray,
+    eager: bool, tol_mm: float, cos_min: float, single_max_mm: float, single_far_mm: float, max_candidates: int,
+    max_combinations: int, distinct_ratio: float, chiral_min: float, swap_partner: IntArray, order_tie: BoolArray,
 ) -> IntArray:  # pragma: no cover - compiled
     """``Labeler._search_lost_segments`` in one compiled call (``_search_lost_segments_numpy`` is the
     reference): the groups of ``nb_group_selection``, the mirror test of the checked ones, then
@@ -1365,7 +1365,10 @@ def nb_search_lost_segments(
     labels replaced when the search explains more. determined (D,): the fit's ``dof_determined``
     (``nb_group_selection``). lab, taken, miss and pose_doubt are updated in place. swap_partner
     (M,): each marker's swap partner (−1 none); a group found with a swap pair's order in doubt
-    (``nb_search_segment_ordered``) has both markers set in order_tie (M,).
+    (``nb_search_segment_ordered``) has both markers set in order_tie (M,). A one-marker group's
+    single candidate must lie within single_max_mm of its prediction, or within single_far_mm once
+    the marker has been unseen for long_lost_frames and its parent or the parent's parent has a
+    marker labeled (``LabelerConfig.single_search_far_mm``).
     Returns the counts (audit relabels, lone labels taken, groups found, orders in doubt)."""
     counts = np.zeros(4, dtype=np.int64)
     lost, audit, add_only, mirror, n_lab = nb_group_selection(
@@ -1429,7 +1432,16 @@ def nb_search_lost_segments(
         for i in range(lone.shape[0]):
             avail[lab[lone[i]]] = True
         _joint_centre(group_seg[g], parent, pre_t, seg_R, seg_t, centre)
-        found, tie = nb_search_segment_ordered(centre, gm, points, avail, tol_mm, cos_min, single_max_mm,
+        smax = single_max_mm
+        if size == 1 and miss[group_members[a]] >= long_lost_frames and single_far_mm > single_max_mm:
+            # its joint centre placed: a marker labeled on its parent or the parent's parent
+            p = parent[group_seg[g]]
+            pp = parent[p] if p >= 0 else -1
+            for m in range(lab.shape[0]):
+                if lab[m] >= 0 and p >= 0 and (marker_segment[m] == p or marker_segment[m] == pp):
+                    smax = single_far_mm
+                    break
+        found, tie = nb_search_segment_ordered(centre, gm, points, avail, tol_mm, cos_min, smax,
                                                max_candidates, max_combinations, distinct_ratio, chiral_min, partner)
         if found.shape[0] == 0:
             continue

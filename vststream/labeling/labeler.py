@@ -227,6 +227,14 @@ class LabelerConfig:
     free_far_mm: float = 500.0
     #: a one-marker segment is re-acquired by the search only this close to its prediction (mm).
     single_search_mm: float = 60.0
+    #: ... and this close once its marker has been unseen for long_lost_frames while its parent or
+    #: the parent's parent has a marker labeled (its joint centre placed): with its only marker hidden, a one-marker
+    #: segment (pyCGM's humerus, RELB) is posed by its joint prior and the chain, and the fit can
+    #: hold it 60-85 mm off for seconds after the marker is back, the marker the single point on its
+    #: shell all along (Sample stress-two seed 4: RELB missed while visible in runs of 70-276
+    #: frames). Under an unlabeled parent (a hand under a lost forearm) the far bound took a wrist
+    #: marker's point for the finger.
+    single_search_far_mm: float = 120.0
     #: rigidity tolerance (mm) for a re-acquired marker against labeled markers of its segment.
     rigid_tol_mm: float = 12.0
     #: a labeled point whose residual exceeds max(reject_sigma × sigma, reject_floor_mm) is dropped.
@@ -373,6 +381,7 @@ class _Track:
     seg_mask: BoolArray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))  # (S, M)
     has_markers: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (S,)
     groups: list[tuple[int, IntArray]] = field(default_factory=list)  # rigid marker groups (reacquire.py)
+    single_markers: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # of one-marker groups
     dof_segment: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (D,) owning segment
     group_start: IntArray = field(default_factory=lambda: np.zeros(1, dtype=np.int64))  # (G+1,) into group_members
     group_members: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # markers of every group
@@ -562,6 +571,8 @@ class Labeler:
             "segment_searches_found": 0,
             "free_flips": 0,
             "free_far": 0,
+            "singles_far": 0,
+            "singles_far_dropped": 0,
             "rigid_drops": 0,
             "audit_relabels": 0,
             "lone_labels_taken": 0,
@@ -639,6 +650,7 @@ class Labeler:
             seg_mask=seg_mask,
             has_markers=seg_mask.any(axis=1),
             groups=groups,
+            single_markers=np.array([int(gm[0]) for _, gm in groups if gm.size == 1], dtype=np.int64),
             root_markers=_root_placing_markers(skel),
             root_trans_dofs=np.array([int(skel.dof_start[r]) + k for r in free_roots(skel) for k in (3, 4, 5)],
                                      dtype=np.int64),
@@ -848,6 +860,7 @@ class Labeler:
         # ---- segment re-acquisition: groups lost at the start of the frame are searched about their
         # joint centres (pose-independent, rigid); round-2 labels stand only when the search finds nothing
         flipped: set[int] = set()  # tracks whose Free child was turned round: fit 2 runs long
+        far: dict[int, IntArray] = {}  # one-marker groups found far off (``_far_singles``): fit 2 runs long
         chain_q: dict[int, FloatArray] = {}  # tracks whose lost chain was found: fit 2 starts from its fit
         if tracked and n:
             taken = claimed2.copy()
@@ -866,7 +879,13 @@ class Labeler:
                         flipped.add(i)
                     if q_far is not None:
                         chain_q[i] = q_far
+                n_found = self.stats["segment_searches_found"]
                 self._search_lost_segments(self.tracks[i], labels[i], fits1[i], points, taken)
+                if self.stats["segment_searches_found"] != n_found and cfg.single_search_far_mm > cfg.single_search_mm:
+                    far_m = self._far_singles(self.tracks[i], before, labels[i], fits1[i], points)
+                    if far_m.size:
+                        far[i] = far_m
+                        self.stats["singles_far"] += int(far_m.size)
                 if self.tracks[i].hanging_feet:
                     others = [(self.tracks[j], fits1[j], labels[j]) for j in tracked if j != i]
                     q_foot = self._search_hanging_feet(self.tracks[i], labels[i], fits1[i], points, taken, others)
@@ -895,13 +914,19 @@ class Labeler:
                 fit = fits1[i]  # round 2 changed nothing: the first fit stands
             else:
                 ts = time.perf_counter_ns()
-                it2 = cfg.flip_fit_iterations if i in flipped else cfg.iterations_round2
+                it2 = cfg.flip_fit_iterations if i in flipped or i in far else cfg.iterations_round2
                 fit = self._fit_labels(t, lab, points, q_ref, it2)
                 if i in flipped:
                     q_ref = np.asarray(fit.q)  # the turned child's new pose is the reference
                 solve_ns += time.perf_counter_ns() - ts
             limit = nb_reject_limit(t.base_sigma, t.resid_ms, float(t.rms_ema), cfg.sigma_tight_mm, cfg.subject_rms_factor,
                                     cfg.resid_factor, float(cfg.reject_sigma), float(cfg.reject_floor_mm))
+            if i in far and nb_bad_residuals(lab, np.asarray(fit.residuals, dtype=np.float64), limit)[1]:
+                lab[far[i]] = -1  # the far point does not fit: fit 2 as without it
+                self.stats["singles_far_dropped"] += int(far[i].size)
+                ts = time.perf_counter_ns()
+                fit = self._fit_labels(t, lab, points, q_ref, cfg.iterations_round2)
+                solve_ns += time.perf_counter_ns() - ts
             # residual-based rejection, worst first: one bad label spreads residual over its chain,
             # so drop the worst offenders and refit from the first fit before judging the rest
             for _ in range(cfg.reject_rounds):
@@ -1268,6 +1293,7 @@ class Labeler:
             np.ascontiguousarray(fit.dof_determined, dtype=np.bool_), points, lab, taken, t.miss, t.pose_doubt,
             self._frame_index, cfg.reacq_after_frames, cfg.long_lost_frames, cfg.long_lost_every, cfg.audit_frames,
             self._frame_index < t.eager_until, cfg.rigid_tol_mm, _SEARCH_COS_MIN, cfg.single_search_mm,
+            cfg.single_search_far_mm,
             MAX_CANDIDATES, MAX_COMBINATIONS, DISTINCT_RATIO, CHIRAL_MIN, t.swap_partner, t.order_tie)
         if counts[0]:
             self.stats["audit_relabels"] += int(counts[0])
@@ -1335,8 +1361,16 @@ class Labeler:
             centre = centre_of(s)
             part = np.array([int(np.flatnonzero(sm == t.swap_partner[m])[0]) if t.swap_partner[m] in sm else -1
                              for m in sm], dtype=np.int64)
+            smax = cfg.single_search_mm
+            p = int(skel.parent[s])
+            if sm.size == 1 and int(t.miss[sm[0]]) >= cfg.long_lost_frames and p >= 0:
+                # its joint centre placed: a marker labeled on its parent or the parent's parent
+                near = t.seg_markers[p] if skel.parent[p] < 0 else np.r_[t.seg_markers[p],
+                                                                          t.seg_markers[int(skel.parent[p])]]
+                if (lab[near] >= 0).any():
+                    smax = max(smax, cfg.single_search_far_mm)
             found, tie = search_segment_ordered(centre, model[sm], points, avail, tol_mm=cfg.rigid_tol_mm,
-                                                single_max_mm=cfg.single_search_mm, partner=part, backend="numpy")
+                                                single_max_mm=smax, partner=part, backend="numpy")
             if found is None:
                 continue
             n_found = int((found >= 0).sum())
@@ -1591,6 +1625,23 @@ class Labeler:
             return
         self.stats["rigid_drops"] += int(nb_rigid_consistency(lab, points, t.pair_a, t.pair_b, t.pair_d, t.resid_ms,
                                                               self.config.rigid_tol_mm))
+
+    def _far_singles(self, t: _Track, before: IntArray, lab: IntArray, fit: Any, points: FloatArray) -> IntArray:
+        """The markers of one-marker groups labeled by this frame's search farther from their model
+        markers than ``single_search_mm`` (``single_search_far_mm``). Fit 2 runs
+        ``flip_fit_iterations`` for them: two iterations from fit 1 leave the humerus most of the
+        way to its elbow point and the forearm off its wrist markers, 17-25 mm each, and the
+        rejection drops the point again. When that fit leaves any residual over its limit, they
+        are dropped and fit 2 is redone without them (a ghost on a hidden shoulder's shell)."""
+        sm = t.single_markers
+        if not sm.size:
+            return _NO_INDICES
+        new = sm[(before[sm] < 0) & (lab[sm] >= 0)]
+        if not new.size:
+            return _NO_INDICES
+        d = points[lab[new]] - np.asarray(fit.model_markers, dtype=np.float64)[new]
+        far: IntArray = new[np.einsum("ij,ij->i", d, d) > self.config.single_search_mm ** 2]
+        return far
 
     def _fit_labels(self, t: _Track, lab: IntArray, points: FloatArray, q0: FloatArray, iterations: int) -> Any:
         return t.solver.fit(nb_observed(lab, t.no_skip, points), q0, iterations=iterations)

@@ -447,6 +447,30 @@ def _stack(parts: list[tuple[FloatArray, FloatArray]]) -> tuple[FloatArray, Floa
     return np.concatenate([p for p, _ in parts]), np.concatenate([s for _, s in parts])
 
 
+def _at_reference(t: _Track, q: FloatArray, seg: int) -> FloatArray:
+    """A copy of ``q`` with ``seg`` and what hangs on it at the reference state."""
+    out = q.copy()
+    sub = t.subtree_dofs[seg]
+    out[sub] = t.q_zero[sub]
+    return out
+
+
+def _relabel(lab: IntArray, sm: IntArray, had: IntArray, new: IntArray, taken: BoolArray) -> None:
+    """Markers ``sm`` relabeled from ``had`` to ``new``, the points' claims moved with them."""
+    taken[had[had >= 0]] = False
+    lab[sm] = new
+    taken[new[new >= 0]] = True
+
+
+def _moved_onto(skel: Skeleton, q: FloatArray, seg: int, pred: FloatArray, points: FloatArray,
+                new: IntArray) -> FloatArray:
+    """``q`` with the Free segment ``seg`` moved rigidly from its predicted markers ``pred`` onto
+    the points labeled ``new`` (``boot.move_free_segment``)."""
+    ok = new >= 0
+    rot, tr = kabsch(pred[ok], points[new[ok]])
+    return move_free_segment(skel, q, seg, rot, tr)
+
+
 def _base_sigma(skel: Skeleton, floor: float) -> FloatArray:
     tr = np.trace(skel.marker_covariance, axis1=1, axis2=2) / 3.0
     tr = np.where(np.isfinite(tr) & (tr > 0), tr, 1.0)
@@ -490,8 +514,6 @@ def _swap_pairs(skel: Skeleton, groups: list[tuple[int, IntArray]], ref: FloatAr
     """Marker pairs (a, b) of one rigid group that a half turn about an axis through the group's
     joint centre could exchange: equally far from the centre, equally far from every other marker
     of the group."""
-    from vststream.kinematics.forward import forward
-
     centres = forward(skel, skel.zero_state()).joint2world_t[0]
     out: list[tuple[int, int, IntArray]] = []
     for s, gm in groups:
@@ -603,8 +625,6 @@ class Labeler:
                     pa.append(int(gm[x]))
                     pb.append(int(gm[y]))
         # distances on the rigid body, from the reference pose (a group turns as one)
-        from vststream.kinematics.forward import forward
-
         ref = forward(skel, skel.zero_state()).markers[0]
         free_children = [
             (s, np.flatnonzero(skel.marker_segment == s).astype(np.int64))
@@ -1086,9 +1106,7 @@ class Labeler:
                 # hangs on it (arms posed off a turned thorax) at their reference state too. So is
                 # one held by a single label that no match near the prediction keeps: that label
                 # may be on another marker's point (a thorax turned round, CLAV on C7's point)
-                q_from = q_from.copy()
-                sub = t.subtree_dofs[seg]
-                q_from[sub] = t.q_zero[sub]
+                q_from = _at_reference(t, q_from, seg)
                 pred = forward(t.skel, q_from).markers[0][sm]
                 best = self._nearest_cluster(cands, points, pred, None)
                 moved = True
@@ -1101,14 +1119,10 @@ class Labeler:
                     best = None
             if best is None:
                 continue
-            taken[had[had >= 0]] = False
-            lab[sm] = best
-            taken[best[best >= 0]] = True
+            _relabel(lab, sm, had, best, taken)
             self.stats["segment_searches_found"] += 1
             if moved:
-                ok = best >= 0
-                rot, tr = kabsch(pred[ok], points[best[ok]])
-                q_out = move_free_segment(t.skel, q_from, seg, rot, tr)
+                q_out = _moved_onto(t.skel, q_from, seg, pred, points, best)
         return q_out
 
     def _nearest_cluster(self, cands: list[tuple[int, float, IntArray]], points: FloatArray, pred: FloatArray,
@@ -1241,9 +1255,7 @@ class Labeler:
                     best = (turn, cl)
             if best is None:
                 continue
-            taken[had[had >= 0]] = False
-            lab[sm] = best[1]
-            taken[best[1][best[1] >= 0]] = True
+            _relabel(lab, sm, had, best[1], taken)
             self.stats["free_flips"] += 1
             changed = True
         return changed, q_out
@@ -1262,20 +1274,14 @@ class Labeler:
                                           max_results=4) if c[0] >= n_had]
         if not cands:
             return None
-        q0 = q_from.copy()
-        sub = t.subtree_dofs[seg]
-        q0[sub] = t.q_zero[sub]
+        q0 = _at_reference(t, q_from, seg)
         pred = forward(t.skel, q0).markers[0][sm]
         best = self._nearest_cluster(cands, points, pred, None)
         if best is None or np.array_equal(best, had):
             return None
-        taken[had[had >= 0]] = False
-        lab[sm] = best
-        taken[best[best >= 0]] = True
+        _relabel(lab, sm, had, best, taken)
         self.stats["free_far"] += 1
-        ok = best >= 0
-        rot, tr = kabsch(pred[ok], points[best[ok]])
-        return move_free_segment(t.skel, q0, seg, rot, tr)
+        return _moved_onto(t.skel, q0, seg, pred, points, best)
 
     def _search_lost_segments(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray, taken: BoolArray) -> None:
         """Search lost groups (every frame) and audit partly labeled ones (every ``audit_frames``,
@@ -1586,9 +1592,7 @@ class Labeler:
             for n_top, top in enumerate(tops):
                 if n_top and prior_cost(cur if s_cur <= s_alt else alt, prior, cfg.chain) < doubt * cfg.chain.prior_mm2:
                     break
-                q0 = q_now.copy()
-                sub = t.subtree_dofs[top]
-                q0[sub] = t.q_zero[sub]
+                q0 = _at_reference(t, q_now, top)
                 f_cur = self._fit_labels(t, lab, points, q0, it)
                 f_alt = self._fit_labels(t, lab2, points, q0, it)
                 s_c = score_labels(f_cur, lab, mk, cfg.chain, prior)
@@ -1673,8 +1677,6 @@ class Labeler:
                 if nb_any(doubt):
                     # a segment fitted to a wrong label (a finger on a wrist marker's point) holds a pose
                     # far from its markers; the reference pose is the better guess for its re-acquisition
-                    from vststream.kinematics.forward import forward
-
                     dofs = doubt[t.dof_segment]
                     q = q.copy()
                     q[dofs] = t.q_zero[dofs]
@@ -1764,8 +1766,6 @@ class Labeler:
         return lab, ns
 
     def _boot_from_ids(self, t: _Track, points: FloatArray, f: IntArray) -> tuple[IntArray | None, Any]:
-        from vststream.kinematics.forward import forward
-        from vststream.labeling.assign import kabsch
         from vststream.labeling.boot import move_root
 
         skel = t.skel

@@ -329,3 +329,41 @@ def test_a_finger_under_a_lost_forearm_is_not_searched_far(demo: Skeleton) -> No
             wrong += [(i, names[m]) for m in arm if want[m] >= 0 and lab[m] != want[m]]
     assert all(hidden)  # the episode is there (a change of the simulator shows)
     assert wrong == [], wrong[:5]
+
+
+def _default_stream(demo: Skeleton, seed: int, frames: int, config: LabelerConfig | None = None,
+                    ) -> tuple[FrameProcessor, dict[str, int], Simulator]:
+    """The stream ``vststream serve`` and ``bench_e2e.py`` run (emit.py's defaults: walking, 10 %
+    occlusion, 3 ghosts) with another seed: the processor and the wrong labels after the boot
+    window (a visible marker unlabeled does not count here: occlusion hides some every frame)."""
+    sim = Simulator(demo, SimConfig(**{**emit.SIM_DEFAULTS, "seed": seed}))
+    proc = FrameProcessor([("Demo", demo)], rate_hz=RATE_HZ, config=config)
+    wrong: dict[str, int] = {}
+    for i in range(frames):
+        f = sim.frame(i)
+        proc.process(f.to_marker_frame())
+        if i >= SETTLE_FRAMES:
+            want = wanted_points(f.point_subject, f.point_marker, 0, demo.n_markers)
+            lab = proc.last_labels[0]
+            for m in np.flatnonzero((lab >= 0) & (lab != want)):
+                wrong[demo.marker_names[int(m)]] = wrong.get(demo.marker_names[int(m)], 0) + 1
+    return proc, wrong, sim
+
+
+def test_a_hand_fitted_half_turned_about_its_one_marker_is_refitted_not_re_initialised(demo: Skeleton) -> None:
+    """Seed 19 of the default stream: every label right, but the fit held the left hand 167-177°
+    turned about the line from the wrist to LFIN, its only marker (which stays where it belongs,
+    so no residual tells). The pose test re-initialised the subject every 0.5 s, and each boot
+    started from that last pose and turned the hand again: three re-initialisations in 3 s,
+    endlessly in a daemon. A fit that turns a joint that far is now refitted with the segment at
+    its reference state (``pose_repair``), and a boot no longer takes a joint so turned from the
+    last pose."""
+    proc, wrong, _ = _default_stream(demo, 19, 720)
+    assert wrong == {}, wrong
+    assert proc.stats["pose_repairs"] >= 1
+    assert proc.stats["reinits"] == 0, proc.stats
+    # the episode is there: without the repair the pose test re-initialises the subject, once
+    # (three times before the boot left the turned hand out of its reference)
+    off, wrong_off, _ = _default_stream(demo, 19, 720, LabelerConfig(pose_repair=False))
+    assert off.stats["pose_reinits"] == 1, off.stats
+    assert wrong_off == {}, wrong_off

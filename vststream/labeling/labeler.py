@@ -148,7 +148,7 @@ TRACKING = 1
 #: The labeler's counters kept per subject as well (``Labeler.subject_stats``, the daemon's
 #: ``vststream_subject_events_total``): what tells an operator why a subject's quality fell.
 SUBJECT_EVENTS = (
-    "boots", "boot_attempts", "reinits", "root_reinits", "stuck_reinits", "pose_reinits",
+    "boots", "boot_attempts", "reinits", "root_reinits", "stuck_reinits", "pose_reinits", "pose_repairs",
     "gap_boots", "gap_boots_found", "lost_events", "reacquisitions", "wrong_ids",
 )
 
@@ -273,6 +273,14 @@ class LabelerConfig:
     #: fast kicks 87°), a labeling with the pelvis and thorax turned round on the legs does.
     pose_reinit_deg: float = 160.0
     pose_reinit_s: float = 0.5
+    #: A fit that turns a joint that far is first refitted with that segment and what hangs on it
+    #: started at the reference state; the refit is kept (counter ``pose_repairs``) when it turns
+    #: no joint that far and its RMS residual is at most pose_repair_rms_mm worse. A segment held
+    #: by one marker (the demo's hand) can sit half turned about the line from its joint to that
+    #: marker, the marker where it belongs: the labels are right and only the warm start is wrong,
+    #: which re-initialising the whole subject does not mend (its last pose is a boot reference).
+    pose_repair: bool = True
+    pose_repair_rms_mm: float = 0.5
     #: retry interval of a failed boot (s), doubling with every failed attempt up to boot_retry_max_s.
     boot_retry_s: float = 0.02
     boot_retry_max_s: float = 0.25
@@ -587,6 +595,7 @@ class Labeler:
             "root_reinits": 0,
             "stuck_reinits": 0,
             "pose_reinits": 0,
+            "pose_repairs": 0,
             "wrong_ids": 0,
             "rejected": 0,
             "absurd_points": 0,
@@ -924,6 +933,7 @@ class Labeler:
             self._rigid_consistency(self.tracks[i], labels[i], points)
         # ---- fit 2 + rejection + segment loss
         fits2: dict[int, Any] = {}
+        min_cos: dict[int, float] = {}
         for i in tracked:
             t = self.tracks[i]
             lab = labels[i]
@@ -979,7 +989,15 @@ class Labeler:
                 ts = time.perf_counter_ns()
                 fit = self._fit_labels(t, lab, points, np.asarray(fits1[i].q), cfg.iterations_round2)
                 solve_ns += time.perf_counter_ns() - ts
+            # the pose test's smallest joint cosine, once per frame (used below)
+            cos = nb_min_joint_cos(np.asarray(fit.seg2world_R, dtype=np.float64), t.joint_seg, t.joint_parent,
+                                   t.joint_rel0) if t.joint_seg.size else 1.0
+            if cfg.pose_repair and cos < self._pose_cos:
+                ts = time.perf_counter_ns()
+                fit, cos = self._repair_turned(t, lab, points, fit, cos)
+                solve_ns += time.perf_counter_ns() - ts
             fits2[i] = fit
+            min_cos[i] = cos
         # ---- state update, claims, subject health
         n_labeled: dict[int, int] = {}
         for i in tracked:
@@ -1019,8 +1037,7 @@ class Labeler:
                 continue
             # a fit that turns a joint further than any body can has labels no audit undoes
             # (the pelvis and thorax turned round on the legs): it boots again
-            if t.joint_seg.size and nb_min_joint_cos(np.asarray(fits2[i].seg2world_R, dtype=np.float64), t.joint_seg,
-                                                     t.joint_parent, t.joint_rel0) < self._pose_cos:
+            if min_cos[i] < self._pose_cos:
                 t.pose_frames += 1
             else:
                 t.pose_frames = 0
@@ -1650,6 +1667,39 @@ class Labeler:
     def _fit_labels(self, t: _Track, lab: IntArray, points: FloatArray, q0: FloatArray, iterations: int) -> Any:
         return t.solver.fit(nb_observed(lab, t.no_skip, points), q0, iterations=iterations)
 
+    def _turned_too_far(self, t: _Track, seg_R: FloatArray) -> IntArray:
+        """The segments whose joint the fit (``seg_R``, segment to world) turns further than
+        ``pose_reinit_deg`` from the reference orientation (``nb_min_joint_cos`` joint by joint)."""
+        rel = np.einsum("jki,jkl->jil", seg_R[t.joint_parent], seg_R[t.joint_seg])
+        cos = (np.einsum("jab,jab->j", t.joint_rel0, rel) - 1.0) / 2.0
+        return np.asarray(t.joint_seg[cos < self._pose_cos], dtype=np.int64)
+
+    def _at_reference_where_turned(self, t: _Track, q: FloatArray, seg_R: FloatArray) -> FloatArray:
+        """``q`` with every segment turned too far, and what hangs on it, at the reference state."""
+        out = q
+        for s in self._turned_too_far(t, seg_R):
+            out = _at_reference(t, out, int(s))
+        return out
+
+    def _repair_turned(self, t: _Track, lab: IntArray, points: FloatArray, fit: Any, cos: float) -> tuple[Any, float]:
+        """``fit`` turns a joint further than a body can (smallest joint cosine ``cos``): the same
+        labels refitted from that subtree's reference state, kept when no joint is turned that far
+        and the residual holds (``LabelerConfig.pose_repair``); else ``fit`` (the pose test
+        re-initialises it in time). Returns the fit kept and its smallest joint cosine."""
+        cfg = self.config
+        q0 = self._at_reference_where_turned(t, np.asarray(fit.q, dtype=np.float64),
+                                             np.asarray(fit.seg2world_R, dtype=np.float64))
+        new = self._fit_labels(t, lab, points, q0, cfg.flip_fit_iterations)
+        r_new, r_old = float(new.rms_mm), float(fit.rms_mm)
+        if not np.isfinite(r_new) or (np.isfinite(r_old) and r_new > r_old + cfg.pose_repair_rms_mm):
+            return fit, cos
+        cos_new = nb_min_joint_cos(np.asarray(new.seg2world_R, dtype=np.float64), t.joint_seg, t.joint_parent,
+                                   t.joint_rel0)
+        if cos_new < self._pose_cos:
+            return fit, cos
+        self._count(t, "pose_repairs")
+        return new, cos_new
+
     def _update_state(self, t: _Track, lab: IntArray, fit: Any, gap: int) -> None:
         # one kernel (labeling/kernels.py): re-acquisition of lost segments (unseen for
         # reacq_after_frames, or dropped on residuals), residual statistics, miss counters, and the
@@ -1725,7 +1775,11 @@ class Labeler:
             return None, None, 0
         self._count(t, "boot_attempts")
         ts = time.perf_counter_ns()
-        refs = [np.asarray(t.fit.q, dtype=np.float64)] if t.fit is not None else []
+        # the last pose is a reference, but not a joint it turned further than a body can: that
+        # may be why the subject is booting again (pose_reinits), and its markers alone do not undo it
+        refs = [self._at_reference_where_turned(t, np.asarray(t.fit.q, dtype=np.float64),
+                                                np.asarray(t.fit.seg2world_R, dtype=np.float64))
+                ] if t.fit is not None else []
         try:
             res = boot(t.skel, t.solver, points[avail], cfg=cfg.boot, references=refs)
         except (ValueError, np.linalg.LinAlgError, FloatingPointError):

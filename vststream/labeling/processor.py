@@ -114,7 +114,8 @@ class FrameProcessor:
     def stats(self) -> dict[str, int]:
         """Counters since start: ``frames``; ``boots`` (subjects initialised) and ``boot_attempts``;
         ``reinits`` (a tracked subject lost, booted again; ``root_reinits``, ``stuck_reinits`` and
-        ``pose_reinits`` count three of the reasons); ``lost_events`` (a segment dropped because
+        ``pose_reinits`` count three of the reasons; ``pose_repairs``: a fit turning a joint that far
+        refitted instead, its labels kept); ``lost_events`` (a segment dropped because
         its residuals blew up); ``reacquisitions`` (a segment unseen for a while labeled again);
         ``segment_searches_found`` (lost groups found by the joint-centre search); ``audit_relabels``;
         ``lone_labels_taken`` (a group's only label, which nothing rigid confirmed, taken back by a

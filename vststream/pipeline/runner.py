@@ -197,7 +197,7 @@ def declare_metrics(reg: Registry) -> None:
                 "Per-stage latency of published frames, µs (stage fanout: handing one frame to every publisher).")
     reg.declare("vststream_subject_events_total", "counter",
                 "Labeler events per subject and event: boots, boot_attempts, reinits (with root_, stuck_ and "
-                "pose_reinits among them), gap_boots(_found), lost_events, reacquisitions, wrong_ids.")
+                "pose_reinits among them), pose_repairs, gap_boots(_found), lost_events, reacquisitions, wrong_ids.")
     reg.declare("vststream_subject_tracking", "gauge", "1 while the subject is tracked, 0 while it is being booted.")
     reg.declare("vststream_subject_quality", "gauge", "The subject's quality in [0, 1] in the last frame processed.")
 

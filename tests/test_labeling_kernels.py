@@ -758,12 +758,13 @@ def test_chain_group_tests_numba_equals_numpy(skel: Skeleton) -> None:
     assert passed > 0
 
 
-@pytest.mark.parametrize(("preset_name", "seed"), [("stress-two", 1), ("realistic", 1)])
+@pytest.mark.parametrize(("preset_name", "seed"), [("stress-two", 1), ("realistic", 4)])
 def test_lost_segment_search_kernel_equals_the_reference(preset_name: str, seed: int) -> None:
     """``Labeler._search_lost_segments`` (one compiled call) labels a stream exactly as its Python
     reference ``_search_lost_segments_numpy``: frame by frame, with the same counters. Two
     subjects close together rob lone labels and relabel audited groups; the realistic walk
-    relabels audits too."""
+    relabels audits too (seed 4: seed 1 has nothing left to relabel since the boot waits for a
+    group's parent to be placed)."""
     from vststream.kinematics import compile as compile_model
     from vststream.labeling.labeler import Labeler
     from vststream.labeling.processor import FrameProcessor

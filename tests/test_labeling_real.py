@@ -23,6 +23,15 @@ import pytest
 from tests.conftest import shared_data
 from tests.labeling_score import score_unlabeled
 
+
+def _boot_of_before() -> Any:
+    """The labeler with the boot of before 2026-12-25, night (``BootConfig.wait_for_parents``
+    off), which these streams' episodes need: the boot now gets them right from the start."""
+    from vststream.labeling.boot import BootConfig
+    from vststream.labeling.labeler import LabelerConfig
+
+    return LabelerConfig(boot=BootConfig(wait_for_parents=False))
+
 # (model, trial, correct >= %, wrong <= %, the wrist pair labeled the other way round, or None)
 CASES = [
     ("59993_Frame_SM.vsk", "59993_Frame_Static.c3d", 94.0, 6.0, ("LWRA", "LWRB")),
@@ -82,12 +91,13 @@ def test_robostatic_is_fitted_about_once_a_frame() -> None:
         proc.process(f)
     calls = 0
     audits0 = proc.stats["swap_audits"]
+    fixed0 = proc.stats["swaps_fixed"]  # the boot leaves both wrist pairs exchanged, fixed on frame 2
     for f in inp.frames[60:]:
         proc.process(f)
     n = len(inp.frames) - 60
     assert calls / n < 1.3, f"{calls / n:.2f} fits a frame"
     assert proc.stats["swap_audits"] - audits0 <= 12
-    assert proc.stats["swaps_fixed"] == 0
+    assert proc.stats["swaps_fixed"] == fixed0
 
 
 def _pelvis_hidden_error_mm(root_velocity: bool, seed: int) -> float:
@@ -329,7 +339,7 @@ def test_a_thorax_booted_turned_round_while_hidden_is_found_at_its_neutral_pose_
     _, skel = load_model(str(shared_data("vst/cadop-pyCGM/Sample_SM.vsk")))[0]
     sim = Simulator(skel, preset("stress-two", frames=80, seed=2))
     first = sim.frame(0)
-    proc = FrameProcessor([(n, skel) for n in first.subject_names], rate_hz=240.0)
+    proc = FrameProcessor([(n, skel) for n in first.subject_names], rate_hz=240.0, config=_boot_of_before())
     seg = skel.marker_segment
     thorax = skel.segment_names.index("Thorax")
     upper = np.flatnonzero(np.isin(seg, [skel.segment_names.index(n) for n in (
@@ -466,7 +476,7 @@ def test_an_elbow_seen_again_far_from_where_the_fit_held_it_is_labeled() -> None
     _, skel = load_model(str(shared_data("vst/cadop-pyCGM/Sample_SM.vsk")))[0]
     sim = Simulator(skel, preset("stress-two", frames=1400, seed=4))
     first = sim.frame(0)
-    proc = FrameProcessor([(n, skel) for n in first.subject_names], rate_hz=240.0)
+    proc = FrameProcessor([(n, skel) for n in first.subject_names], rate_hz=240.0, config=_boot_of_before())
     elb = skel.marker_names.index("RELB")
     body: list[int] = []
     hidden = []

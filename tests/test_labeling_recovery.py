@@ -221,8 +221,9 @@ def test_a_subject_fitted_turned_round_on_its_legs_boots_again(real_robo: Skelet
     and 0.5 s later every marker is right. With the gap handling of before (``OLD_GAPS``) and
     without ``root_cluster_search``: with it the stream does not get there (every marker right,
     one boot fewer, no pose rule)."""
+    old_boot = dataclasses.replace(OLD_GAPS.boot, wait_for_parents=False)  # the boot then (the episode)
     proc, bad = _dropped_stream(real_robo, seed=0, until=1000, scored_from=820,
-                                config=dataclasses.replace(OLD_GAPS, root_cluster_search=False))
+                                config=dataclasses.replace(OLD_GAPS, root_cluster_search=False, boot=old_boot))
     assert bad == {}, bad
     assert proc.stats["pose_reinits"] >= 1
     assert proc.stats["errors"] == 0
@@ -348,6 +349,46 @@ def _default_stream(demo: Skeleton, seed: int, frames: int, config: LabelerConfi
             for m in np.flatnonzero((lab >= 0) & (lab != want)):
                 wrong[demo.marker_names[int(m)]] = wrong.get(demo.marker_names[int(m)], 0) + 1
     return proc, wrong, sim
+
+
+def test_the_default_streams_head_is_booted_facing_forwards(demo: Skeleton) -> None:
+    """Frame 4 of the default stream (seed 1): the boot's rigid-cluster path placed the pelvis
+    and then searched every unlabeled group about its joint centre as the pelvis-only fit put it.
+    The thorax, found in that same search, leant 8° from where that fit held it, so the head's
+    centre was ~65 mm off and its four markers (a near-symmetric rectangle) matched half turned,
+    each 20 mm off (RMS 9.6 mm, under the 12 mm acceptance). The head was tracked facing
+    backwards until the pose test re-initialised the subject 0.5 s later, twice (1.98 % of the
+    labels wrong after the boot window, 2 of 3 bench_e2e runs at 240 Hz re-initialising). A group
+    is now searched only once the fit has placed its parent from markers of its own."""
+    from vststream.labeling.boot import boot
+    from vststream.labeling.processor import default_solver_factory
+
+    sim = Simulator(demo, SimConfig(**{**emit.SIM_DEFAULTS, "seed": 1}))
+    f = sim.frame(4)
+    res = boot(demo, default_solver_factory(demo), np.asarray(f.to_marker_frame().points, dtype=np.float64))
+    assert res is not None
+    want = wanted_points(f.point_subject, f.point_marker, 0, demo.n_markers)
+    head = [demo.marker_names.index(n) for n in ("LFHD", "RFHD", "LBHD", "RBHD")]
+    assert all(want[m] >= 0 for m in head)  # the episode is there: all four in view
+    assert [int(res.labels[m]) for m in head] == [int(want[m]) for m in head]
+    assert float(res.fit.rms_mm) < 3.0
+    # the episode is there: the boot of before turns the head round
+    from vststream.labeling.boot import BootConfig
+
+    old = boot(demo, default_solver_factory(demo), np.asarray(f.to_marker_frame().points, dtype=np.float64),
+               cfg=BootConfig(wait_for_parents=False))
+    assert old is not None
+    assert all(int(old.labels[m]) != int(want[m]) for m in head)
+
+
+def test_the_default_stream_is_tracked_without_a_re_initialisation(demo: Skeleton) -> None:
+    """Seeds 1 and 15 of the default stream booted with the head facing backwards (above); each
+    was labeled wrong until the pose test re-initialised it."""
+    for seed in (1, 15):
+        proc, wrong, _ = _default_stream(demo, seed, 720)
+        assert wrong == {}, (seed, wrong)
+        assert proc.stats["reinits"] == 0, (seed, proc.stats)
+        assert proc.stats["errors"] == 0
 
 
 def test_a_hand_fitted_half_turned_about_its_one_marker_is_refitted_not_re_initialised(demo: Skeleton) -> None:

@@ -36,6 +36,9 @@ FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
 
+#: ``_search_unlabeled``: rounds of search and fit at most (a group waits for its parent's fit).
+SEARCH_DEPTH = 4
+
 
 class FitLike(Protocol):
     @property
@@ -82,6 +85,10 @@ class BootConfig:
     cluster_passes: int = 4
     #: rigidity tolerance (mm) of the cluster match of Free children (a Thorax's markers vary more).
     child_cluster_tol_mm: float = 30.0
+    #: the search of unlabeled groups about their joint centres waits for each group's parent to
+    #: be placed by markers of its own (``_search_unlabeled``); False: every group is searched at
+    #: once, about where the fit holds its parent (the boot before 2026-12-25, night).
+    wait_for_parents: bool = True
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -233,17 +240,61 @@ def _icp(
 
 def _search_unlabeled(
     skel: Skeleton, fit: Any, points: FloatArray, labels: IntArray, groups: Sequence[tuple[int, IntArray]],
-    tol_mm: float,
-) -> None:
+    tol_mm: float, solver: SolverLike | None = None, iterations: int = 0, wait: bool = True,
+) -> Any:
+    """Each unlabeled group is searched about its joint centre as ``fit`` places it, once the
+    group's parent has a marker of its own labeled. A parent with none is held where the prior
+    puts it, which can be tens of mm off (a trunk leaning 8° moves the neck 65 mm), and
+    a near-symmetric group then matches its half-turned labeling better than its own (the demo's
+    head booted facing backwards, its four markers 20 mm off), or an arm takes points of the
+    other arm. A group whose parent is found in the same pass waits for it to be fitted: with a
+    ``solver`` the labels found are fitted (``iterations``) and the waiting groups searched, up to
+    ``SEARCH_DEPTH`` passes. Returns the last fit (``fit`` itself when nothing waited)."""
+    for _ in range(SEARCH_DEPTH):
+        waiting = _search_pass(skel, fit, points, labels, groups, tol_mm, wait)
+        if solver is None or not waiting:
+            break
+        ok = labels >= 0
+        obs = np.full((skel.n_markers, 3), np.nan)
+        obs[ok] = points[labels[ok]]
+        fit = solver.fit(obs, np.asarray(fit.q, dtype=np.float64), iterations=iterations)
+    return fit
+
+
+def _search_pass(
+    skel: Skeleton, fit: Any, points: FloatArray, labels: IntArray, groups: Sequence[tuple[int, IntArray]],
+    tol_mm: float, wait: bool = True,
+) -> bool:
+    """One pass of ``_search_unlabeled`` (groups in tree order); whether a group waits for a
+    parent group found in it. A group whose parent has no marker labeled (its own, or those of
+    segments hung on it by Dummy joints) is not searched: the fit holds that parent where the
+    prior puts it."""
     seg_R = np.asarray(fit.seg2world_R, dtype=np.float64)
     seg_t = np.asarray(fit.seg2world_t, dtype=np.float64)
     model = np.asarray(fit.model_markers, dtype=np.float64)
     taken = np.zeros(points.shape[0], dtype=bool)
     taken[labels[labels >= 0]] = True
+    owner = _dummy_owner(skel)
+    mk_owner = owner[skel.marker_segment]
+    has = np.zeros(skel.n_segments, dtype=bool)
+    has[mk_owner] = True
+    placed = np.zeros(skel.n_segments, dtype=bool)
+    placed[mk_owner[labels >= 0]] = True
+    found_now = np.zeros(skel.n_segments, dtype=bool)
+    waits = False
     for s, sm in groups:
         if (labels[sm] >= 0).any():
             continue
         p = int(skel.parent[s])
+        a = int(owner[p]) if p >= 0 else -1
+        while a >= 0 and not has[a]:
+            a = int(skel.parent[a])
+            a = int(owner[a]) if a >= 0 else -1
+        if wait and a >= 0 and found_now[a]:
+            waits = True
+            continue
+        if wait and a >= 0 and not placed[a]:
+            continue
         centre = skel.pre_t[s].copy() if p < 0 else seg_t[p] + seg_R[p] @ skel.pre_t[s]
         found = search_segment(centre, model[sm], points, ~taken, tol_mm=tol_mm, max_angle_rad=2.5)
         if found is None:
@@ -251,6 +302,18 @@ def _search_unlabeled(
         okf = found >= 0
         labels[sm[okf]] = found[okf]
         taken[found[okf]] = True
+        found_now[s] = True
+    return waits
+
+
+def _dummy_owner(skel: Skeleton) -> IntArray:
+    """Each segment's owner: itself, or up through Dummy joints the segment it turns with."""
+    owner = np.arange(skel.n_segments, dtype=np.int64)
+    for s in range(skel.n_segments):  # parents come before their children
+        p = int(skel.parent[s])
+        if p >= 0 and int(skel.joint_type[s]) == JointType.DUMMY:
+            owner[s] = owner[p]
+    return owner
 
 
 def boot(
@@ -301,7 +364,8 @@ def _finish(
     radius = cfg.refine_radii_mm[-1]
     a = assign(x, np.full(m, radius / 4.0), points, gate=16.0, ratio=0.0)
     labels = a.col
-    _search_unlabeled(skel, fit, points, labels, searchable, cfg.search_tol_mm)
+    fit = _search_unlabeled(skel, fit, points, labels, searchable, cfg.search_tol_mm, solver, cfg.refine_iterations,
+                            cfg.wait_for_parents)
     ok = labels >= 0
     n_lab = int(ok.sum())
     if n_lab < need:
@@ -365,7 +429,10 @@ def _boot_cluster(skel: Skeleton, solver: SolverLike, points: FloatArray, cfg: B
                 okc = near[2] >= 0
                 labels[sm[okc]] = near[2][okc]
                 taken[near[2][okc]] = True
-            _search_unlabeled(skel, fit, points, labels, searchable, cfg.search_tol_mm)
+            fit = _search_unlabeled(skel, fit, points, labels, searchable, cfg.search_tol_mm, solver,
+                                    cfg.refine_iterations, cfg.wait_for_parents)
+            q = np.asarray(fit.q, dtype=np.float64)
+            x = np.asarray(fit.model_markers, dtype=np.float64)
             # markers close to where the fit puts them
             free_m = np.flatnonzero(labels < 0)
             if free_m.size:
@@ -532,7 +599,7 @@ def _refine_icp(
         if fit is not None:
             # limbs far from the reference pose (a T-pose against an arms-down model): search each
             # unlabeled segment about its joint centre, proximal first
-            _search_unlabeled(skel, fit, points, labels, searchable, cfg.search_tol_mm)
+            _search_unlabeled(skel, fit, points, labels, searchable, cfg.search_tol_mm, wait=cfg.wait_for_parents)
             ok = labels >= 0
         obs = np.full((m, 3), np.nan)
         obs[ok] = points[labels[ok]]

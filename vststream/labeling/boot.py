@@ -30,7 +30,13 @@ from vststream.geometry.rotations import helical_to_matrix, matrix_to_helical
 from vststream.kinematics.forward import forward
 from vststream.kinematics.tree import JointType, Skeleton
 from vststream.labeling.assign import assign, kabsch
-from vststream.labeling.reacquire import CLUSTER_MAX_POINTS, cluster_match, rigid_groups, search_segment
+from vststream.labeling.reacquire import (
+    CLUSTER_MAX_POINTS,
+    cluster_match,
+    dummy_owner,
+    rigid_groups,
+    search_segment,
+)
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -274,7 +280,7 @@ def _search_pass(
     model = np.asarray(fit.model_markers, dtype=np.float64)
     taken = np.zeros(points.shape[0], dtype=bool)
     taken[labels[labels >= 0]] = True
-    owner = _dummy_owner(skel)
+    owner = dummy_owner(skel)
     mk_owner = owner[skel.marker_segment]
     has = np.zeros(skel.n_segments, dtype=bool)
     has[mk_owner] = True
@@ -304,16 +310,6 @@ def _search_pass(
         taken[found[okf]] = True
         found_now[s] = True
     return waits
-
-
-def _dummy_owner(skel: Skeleton) -> IntArray:
-    """Each segment's owner: itself, or up through Dummy joints the segment it turns with."""
-    owner = np.arange(skel.n_segments, dtype=np.int64)
-    for s in range(skel.n_segments):  # parents come before their children
-        p = int(skel.parent[s])
-        if p >= 0 and int(skel.joint_type[s]) == JointType.DUMMY:
-            owner[s] = owner[p]
-    return owner
 
 
 def boot(

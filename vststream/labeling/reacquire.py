@@ -188,17 +188,23 @@ def mirrored(rel_m: FloatArray, rel_p: FloatArray) -> bool:
     return sign < 0
 
 
+def dummy_owner(skel: Skeleton) -> IntArray:
+    """Each segment's owner: itself, or the segment it turns with, up through Dummy joints."""
+    owner = np.arange(skel.n_segments, dtype=np.int64)
+    for s in range(skel.n_segments):  # parents come before their children
+        p = int(skel.parent[s])
+        if p >= 0 and int(skel.joint_type[s]) == JointType.DUMMY:
+            owner[s] = owner[p]
+    return owner
+
+
 def rigid_groups(skel: Skeleton) -> list[tuple[int, IntArray]]:
     """The searchable rigid marker groups: (segment, marker indices) for every segment with a
     Hinge, HardySpicer or Ball joint, its markers joined by those of descendants attached through
     Dummy joints only (they turn with it about the same joint centre, e.g. pyCGM's LANK on
     LeftTibialTorsioned). Groups without markers are left out."""
     n = skel.n_segments
-    owner = np.arange(n)
-    for s in range(n):
-        p = int(skel.parent[s])
-        if p >= 0 and int(skel.joint_type[s]) == JointType.DUMMY:
-            owner[s] = owner[p]
+    owner = dummy_owner(skel)
     out: list[tuple[int, IntArray]] = []
     for s in range(n):
         if int(skel.joint_type[s]) in (JointType.DUMMY, JointType.FREE):

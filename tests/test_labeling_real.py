@@ -91,7 +91,7 @@ def test_robostatic_is_fitted_about_once_a_frame() -> None:
         proc.process(f)
     calls = 0
     audits0 = proc.stats["swap_audits"]
-    fixed0 = proc.stats["swaps_fixed"]  # the boot leaves both wrist pairs exchanged, fixed on frame 2
+    fixed0 = proc.stats["swaps_fixed"]  # both wrist pairs come out exchanged on frames 1-3, then fixed
     for f in inp.frames[60:]:
         proc.process(f)
     n = len(inp.frames) - 60

@@ -12,6 +12,7 @@ import pytest
 from vststream.frames import MarkerFrame
 from vststream.kinematics import Skeleton, forward
 from vststream.kinematics import compile as compile_model
+from vststream.labeling.labeler import LabelerConfig
 from vststream.labeling.processor import FrameProcessor
 from vststream.labeling.score import SubjectScore, noise_floor_mm, wanted_points
 from vststream.sim import Simulator, preset
@@ -151,6 +152,39 @@ def test_a_segment_a_search_relabels_is_predicted_where_it_was_found(demo: Skele
     assert len(worst) >= 20  # searches found something on that many frames
     far = [(round(e, 1), i) for e, i in worst if e > 25.0]
     assert far == [], far
+
+
+def _wrong_or_missed(skel: Skeleton, frames: range, config: LabelerConfig) -> tuple[dict[int, int], FrameProcessor]:
+    """The target walk (seed 1) up to the end of ``frames``: visible markers unlabeled or labeled
+    wrong on each frame of ``frames`` that has any."""
+    cfg = preset("target", frames=frames.stop, seed=1)
+    sim = Simulator(skel, cfg)
+    proc = FrameProcessor([("S", skel)], rate_hz=cfg.rate_hz, config=config)
+    bad: dict[int, int] = {}
+    for i in range(frames.stop):
+        f = sim.frame(i)
+        proc.process(f.to_marker_frame())
+        if i in frames:
+            want = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)
+            n = int(np.count_nonzero((proc.last_labels[0] != want) & (want >= 0)))
+            if n:
+                bad[i] = n
+    return bad, proc
+
+
+def test_a_root_match_on_ghosts_is_undone(demo: Skeleton) -> None:
+    """The target walk, seed 1, frame 5 111: LPSI alone of the pelvis in view, labeled right. The
+    root audit (``root_single_label_match``) found two ghosts and LPSI's point in the shape of the
+    pelvis near its prediction and took them; fit 2 was then 55 mm off, and 27 labels were dropped
+    on that frame. When fit 2 after such a match leaves residuals over the rejection limit and the
+    fit with the one label back leaves fewer, the label is put back (``root_match_undo``)."""
+    window = range(5105, 5125)
+    bad, proc = _wrong_or_missed(demo, window, LabelerConfig())
+    assert proc.stats["root_matches_undone"] >= 1
+    assert bad == {}, bad
+    bad, proc = _wrong_or_missed(demo, window, LabelerConfig(root_match_undo=False))
+    assert proc.stats["root_matches_undone"] == 0
+    assert max(bad.values(), default=0) >= 20, bad  # the episode: without the undo, it is back
 
 
 def test_two_subjects_close_together(demo: Skeleton) -> None:

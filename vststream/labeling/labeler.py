@@ -201,8 +201,11 @@ class LabelerConfig:
     #: takes a whole cluster there that does not: the label may be on another marker's point
     #: (RASI on RPSI's, the rest of the pelvis unlabeled: too few markers unlabeled for
     #: ``stuck_reinit_s``). Under the old gap handling (``bench_recovery.py --old-gaps``) every
-    #: marker is right in 117 of 120 seeds with it, 115 without.
+    #: marker is right in 117 of 120 seeds with it, 115 without. The cluster may be ghosts: when fit
+    #: 2 with it leaves residuals over the rejection limit and a fit with the one label back leaves
+    #: fewer, the label is put back (``root_match_undo``; counter ``root_matches_undone``).
     root_single_label_match: bool = True
+    root_match_undo: bool = True
     #: A foot (two markers) under a hidden shank, its thigh posed, is searched about the knee
     #: (``limbs.py``): two free points at the foot's pair distance that admit an ankle centre at
     #: the shank's length from the knee, within foot_tol_mm. Of several such pairs (the same two
@@ -611,6 +614,7 @@ class Labeler:
             "chain_searches_found": 0,
             "swaps_fixed": 0,
             "swap_audits": 0,
+            "root_matches_undone": 0,
             "order_ties": 0,
             "gap_boots": 0,
             "gap_boots_found": 0,
@@ -891,6 +895,7 @@ class Labeler:
         flipped: set[int] = set()  # tracks whose Free child was turned round: fit 2 runs long
         far: dict[int, IntArray] = {}  # one-marker groups found far off (``_far_singles``): fit 2 runs long
         chain_q: dict[int, FloatArray] = {}  # tracks whose lost chain was found: fit 2 starts from its fit
+        root_swaps: dict[int, list[tuple[IntArray, IntArray]]] = {}  # roots' single labels replaced: (markers, had)
         if tracked and n:
             taken = claimed2.copy()
             for i in tracked:
@@ -899,7 +904,10 @@ class Labeler:
                 before = labels[i].copy()
                 # a root with all its markers labeled has nothing to search: the common case
                 if self.tracks[i].free_children or any(labels[i][m] < 0 for m in self.tracks[i].root_cluster_markers):
-                    q_root = self._search_free_children(self.tracks[i], labels[i], fits1[i], points, taken)
+                    swaps: list[tuple[IntArray, IntArray]] = []
+                    q_root = self._search_free_children(self.tracks[i], labels[i], fits1[i], points, taken, swaps)
+                    if swaps:
+                        root_swaps[i] = swaps
                     if q_root is not None:
                         chain_q[i] = q_root
                     flip, q_far = self._check_free_flips(self.tracks[i], labels[i], fits1[i], points, taken,
@@ -956,6 +964,11 @@ class Labeler:
                 self.stats["singles_far_dropped"] += int(far[i].size)
                 ts = time.perf_counter_ns()
                 fit = self._fit_labels(t, lab, points, q_ref, cfg.iterations_round2)
+                solve_ns += time.perf_counter_ns() - ts
+            if i in root_swaps and cfg.root_match_undo:
+                ts = time.perf_counter_ns()
+                fit, q_ref = self._undo_root_match(t, lab, points, fit, q_ref, np.asarray(fits1[i].q), limit,
+                                                   root_swaps[i], [labels[j] for j in tracked if j != i])
                 solve_ns += time.perf_counter_ns() - ts
             # residual-based rejection, worst first: one bad label spreads residual over its chain,
             # so drop the worst offenders and refit from the first fit before judging the rest
@@ -1082,7 +1095,8 @@ class Labeler:
                        float(cfg.gate_chi2), float(cfg.rigid_tol_mm))
 
     def _search_free_children(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray,
-                              taken: BoolArray) -> FloatArray | None:
+                              taken: BoolArray, root_swaps: list[tuple[IntArray, IntArray]] | None = None,
+                              ) -> FloatArray | None:
         """A lost Free-jointed child (pyCGM's Thorax, Head: no fixed joint centre) is found by a
         rigid-cluster match of its markers near where the chain predicts it, or else near its
         neutral pose on its parent; a partly labeled one is audited (markers added, never moved,
@@ -1091,7 +1105,8 @@ class Labeler:
         (``LabelerConfig.root_cluster_search``), whose label a whole cluster near the prediction
         may replace (``root_single_label_match``). Returns, when a root or a child found about its
         neutral pose was relabeled, the first fit's state with that segment moved onto its points
-        (``boot.move_free_segment``): fit 2 starts there."""
+        (``boot.move_free_segment``): fit 2 starts there. A root's single label so replaced is
+        appended to ``root_swaps`` as (markers, labels before) for ``_undo_root_match``."""
         cfg = self.config
         model = np.asarray(fit.model_markers, dtype=np.float64)
         n_children = len(t.free_children)
@@ -1134,6 +1149,8 @@ class Labeler:
                 best = self._nearest_cluster(cands, points, pred, None)
                 if best is not None and int(np.count_nonzero(best >= 0)) <= n_had:
                     best = None
+                if best is not None and root_swaps is not None:
+                    root_swaps.append((sm, had))
             if best is None:
                 continue
             _relabel(lab, sm, had, best, taken)
@@ -1141,6 +1158,31 @@ class Labeler:
             if moved:
                 q_out = _moved_onto(t.skel, q_from, seg, pred, points, best)
         return q_out
+
+    def _undo_root_match(self, t: _Track, lab: IntArray, points: FloatArray, fit: Any, q_ref: FloatArray,
+                         q1: FloatArray, limit: FloatArray, swaps: list[tuple[IntArray, IntArray]],
+                         others: list[IntArray]) -> tuple[Any, FloatArray]:
+        """Fit 2 after a root's single label was replaced by a cluster (``root_single_label_match``):
+        when it leaves residuals over ``limit`` the cluster may be ghosts near the prediction (the
+        demo walk, frame 5 111: LPSI alone in view, two ghosts and its point taken for the pelvis,
+        fit 2 55 mm off and 27 labels dropped). A fit from the first fit's state ``q1`` with the
+        label put back replaces it when it leaves fewer such residuals. Returns (fit, reference)."""
+        _, n_bad = nb_bad_residuals(lab, np.asarray(fit.residuals, dtype=np.float64), limit)
+        if not n_bad:
+            return fit, q_ref
+        alt = lab.copy()
+        for sm, had in swaps:
+            alt[sm] = -1
+            used = np.concatenate([alt[alt >= 0], *[o[o >= 0] for o in others]])
+            keep = (had >= 0) & ~np.isin(had, used)
+            alt[sm[keep]] = had[keep]
+        fit_alt = self._fit_labels(t, alt, points, q1, self.config.iterations_round2)
+        _, n_alt = nb_bad_residuals(alt, np.asarray(fit_alt.residuals, dtype=np.float64), limit)
+        if n_alt >= n_bad:
+            return fit, q_ref
+        lab[:] = alt
+        self.stats["root_matches_undone"] += 1
+        return fit_alt, q1
 
     def _nearest_cluster(self, cands: list[tuple[int, float, IntArray]], points: FloatArray, pred: FloatArray,
                          had: IntArray | None) -> IntArray | None:

@@ -87,13 +87,20 @@ def test_find_foot_takes_the_one_pair_that_fits_and_none_of_two() -> None:
     assert got2 is None
 
 
-def test_pig_models_have_two_hanging_feet_and_the_demo_none() -> None:
+def test_pig_models_and_the_demo_have_two_hanging_feet() -> None:
+    """PiG's feet hang under a Ball knee, the demo's under a Hinge (its ankle then keeps its offset
+    along the knee's axis: ``axial_mm``)."""
     from tests.conftest import shared_data
     from vststream.kinematics import compile as compile_model
     from vststream.sim.models import load_model
     from vststream.template import load_demo
 
-    assert hanging_feet(compile_model(load_demo())) == []  # its knees are hinges, its ankles on the tibia
+    demo = compile_model(load_demo())
+    feet = hanging_feet(demo)
+    assert sorted(tuple(demo.marker_names[m] for m in hf.markers) for hf in feet) == [("LHEE", "LTOE"), ("RHEE", "RTOE")]
+    for hf in feet:
+        assert sorted(demo.marker_names[m][1:] for m in hf.between) == ["ANK", "TIB"]
+        assert hf.axial_mm is not None
     skel = load_model(str(shared_data("vst/cadop-pyCGM/RoboSM.vsk")))[0][1]
     feet = hanging_feet(skel)
     names = skel.marker_names
@@ -102,6 +109,50 @@ def test_pig_models_have_two_hanging_feet_and_the_demo_none() -> None:
         assert sorted(names[m][1:] for m in hf.between) == ["ANK", "TIB"]
         assert skel.segment_names[hf.anchor].endswith("Femur")
         assert 300.0 < hf.shank_len < 500.0
+        assert hf.axial_mm is None
+
+
+def test_a_foot_under_a_hinge_knee_is_found_on_the_hinge_and_its_shank_swung_there() -> None:
+    """The demo's left leg, its knee bent 0.7 rad from the reference state: the foot's two points
+    are found, and the shank swung from the reference to the found ankle lands it there. The same
+    points turned 20 degrees about the knee across the hinge (every distance from the knee kept)
+    admit no ankle on the hinge's circle: refused with the axis, taken without it."""
+    from vststream.geometry.rotations import helical_to_matrix
+    from vststream.kinematics import compile as compile_model
+    from vststream.kinematics import forward
+    from vststream.labeling.limbs import joint_centre, knee_axis, swing_shank
+    from vststream.template import load_demo
+
+    skel = compile_model(load_demo())
+    hf = next(h for h in hanging_feet(skel) if skel.marker_names[int(h.markers[0])] == "LHEE")
+    q0 = skel.zero_state()
+    q1 = q0.copy()
+    q1[int(skel.dof_start[hf.shank])] += 0.7
+    ref, bent = forward(skel, q0), forward(skel, q1)
+    R0, t0 = ref.seg2world_R[0], ref.seg2world_t[0]
+    knee = joint_centre(skel, hf.shank, R0, t0)
+    ankle_now = joint_centre(skel, hf.foot, R0, t0)
+    ankle_bent = joint_centre(skel, hf.foot, bent.seg2world_R[0], bent.seg2world_t[0])
+    assert np.linalg.norm(ankle_bent - ankle_now) > 200.0
+    axis = knee_axis(skel, hf.shank, R0[hf.anchor])
+    rng = np.random.default_rng(3)
+    points = np.vstack([bent.markers[0][hf.markers], knee + rng.uniform(-1500, 1500, (5, 3))])
+    avail = np.ones(len(points), dtype=bool)
+    got = find_foot(hf, knee, ankle_now, points, avail, pair_tol_mm=15.0, reach_tol_mm=15.0, axis=axis)
+    assert got is not None and got[0].tolist() == [0, 1]
+    assert np.linalg.norm(got[1] - ankle_bent) < 1e-6
+    q = swing_shank(skel, q0, hf, ankle_now, got[1], knee, R0[hf.anchor])
+    assert q == pytest.approx(q1, abs=1e-9)
+    swung = forward(skel, q)
+    assert np.linalg.norm(joint_centre(skel, hf.foot, swung.seg2world_R[0], swung.seg2world_t[0]) - ankle_bent) < 1e-6
+    # turned across the hinge: the ankle leaves the hinge's plane by ~140 mm
+    across = np.cross(axis, ankle_bent - knee)
+    turn = helical_to_matrix(across / np.linalg.norm(across) * np.radians(20.0))
+    off = points.copy()
+    off[:2] = knee + (off[:2] - knee) @ turn.T
+    assert find_foot(hf, knee, ankle_now, off, avail, pair_tol_mm=15.0, reach_tol_mm=15.0, axis=axis) is None
+    got = find_foot(hf, knee, ankle_now, off, avail, pair_tol_mm=15.0, reach_tol_mm=15.0)
+    assert got is not None and got[0].tolist() == [0, 1]
 
 
 def test_a_cloud_of_thousands_about_the_knee_is_not_searched() -> None:

@@ -187,6 +187,33 @@ def test_a_root_match_on_ghosts_is_undone(demo: Skeleton) -> None:
     assert max(bad.values(), default=0) >= 20, bad  # the episode: without the undo, it is back
 
 
+def test_a_foot_under_a_hidden_shank_and_a_hinge_knee_is_found_about_the_knee(demo: Skeleton) -> None:
+    """30 % occlusion, seed 1: LHEE and LTOE come back at frame 846 while LTIB and LANK stay hidden
+    to frame 884. The demo's knee is a Hinge, its tibia held while the real one swings: the held
+    foot was 156-386 mm from its points, and both missed on 39 frames. The foot search about the
+    knee (``limbs.find_foot``, the ankle on the hinge's circle) finds them once the thigh is
+    labeled again (frame 850)."""
+    cfg = preset("stress-occlusion", frames=885, seed=1)
+    names = list(demo.marker_names)
+    foot = [names.index("LHEE"), names.index("LTOE")]
+    missed = {}
+    for search in (True, False):
+        sim = Simulator(demo, cfg)
+        proc = FrameProcessor([("S", demo)], rate_hz=cfg.rate_hz, config=LabelerConfig(foot_search=search))
+        n = 0
+        for i in range(885):
+            f = sim.frame(i)
+            proc.process(f.to_marker_frame())
+            if i >= 846:
+                want = wanted_points(f.point_subject, f.point_marker, 0, demo.n_markers)[foot]
+                assert (want >= 0).all()  # the foot is in view
+                n += int((proc.last_labels[0][foot] != want).any())
+        missed[search] = n
+        assert proc.stats["errors"] == 0
+    assert missed[True] <= 5, missed  # frames 846-850: the thigh hidden as well, nothing to search from
+    assert missed[False] >= 30, missed
+
+
 def test_two_subjects_close_together(demo: Skeleton) -> None:
     """Same model twice, 1 m apart, walking side by side: no point claimed twice (checked every
     frame in _run), both tracked, losses recovered."""

@@ -116,6 +116,7 @@ from vststream.labeling.limbs import (
     find_foot,
     hanging_feet,
     joint_centre,
+    knee_axis,
     other_foot_fits,
     swing_shank,
 )
@@ -402,7 +403,7 @@ class _Track:
     free_rel0_R: list[FloatArray] = field(default_factory=list)  # their neutral child-to-parent rotations
     root_clusters: list[tuple[int, IntArray]] = field(default_factory=list)  # Free roots with >= 3 markers
     root_cluster_markers: tuple[int, ...] = ()  # all their markers, as ints (checked every frame)
-    hanging_feet: list[HangingFoot] = field(default_factory=list)  # feet under a Ball shank (limbs.py)
+    hanging_feet: list[HangingFoot] = field(default_factory=list)  # feet under a Ball or Hinge shank (limbs.py)
     pair_a: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # marker pairs on one rigid body
     pair_b: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     pair_d: FloatArray = field(default_factory=lambda: np.zeros(0))  # their model distance (mm)
@@ -1227,7 +1228,9 @@ class Labeler:
             ankle_now = joint_centre(skel, hf.foot, seg_R, seg_t)
             avail = ~taken
             avail[fl[fl >= 0]] = True
-            got = find_foot(hf, knee, ankle_now, points, avail, pair_tol_mm=cfg.foot_tol_mm, reach_tol_mm=cfg.foot_tol_mm)
+            axis = None if hf.axial_mm is None else knee_axis(skel, hf.shank, seg_R[hf.anchor])
+            got = find_foot(hf, knee, ankle_now, points, avail, pair_tol_mm=cfg.foot_tol_mm, reach_tol_mm=cfg.foot_tol_mm,
+                            axis=axis)
             if got is None:
                 continue
             cl, ankle = got

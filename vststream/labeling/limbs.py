@@ -6,7 +6,9 @@ held foot drifts 150-340 mm from where its markers are, beyond every gate and se
 foot can be is still bounded: the ankle's joint centre lies at the tibia's fixed length from the
 knee's, and each foot marker at its fixed distance from the ankle's. Two free points at the foot
 pair's distance that admit such an ankle are a candidate; of several, the one whose markers sit
-nearest their neutral angles at the ankle, if clearly so (``find_foot``).
+nearest their neutral angles at the ankle, if clearly so (``find_foot``). Under a Hinge knee (the
+demo's) the ankle is bounded further, to the hinge's circle about the knee: its
+offset along the knee's axis is fixed (``HangingFoot.axial_mm``).
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ BoolArray = npt.NDArray[np.bool_]
 
 @dataclass(frozen=True, slots=True)
 class HangingFoot:
-    """A two-marker segment under one Ball-jointed segment (the shank) and Dummy-joined ones."""
+    """A two-marker segment under one Ball- or Hinge-jointed segment (the shank) and Dummy-joined ones."""
 
     foot: int  # the foot's segment
     markers: IntArray  # (2,) its markers
@@ -40,11 +42,15 @@ class HangingFoot:
     pair_mm: float  # between the two foot markers (mm)
     ankle_deg: FloatArray  # (2,) at the ankle centre, each marker's angle from the shank's axis (neutral pose)
     between_list: tuple[int, ...] = ()  # ``between`` as ints (checked every frame)
+    #: a Hinge knee: the ankle centre turns about the knee's axis, so its offset along that axis
+    #: (mm, from the knee) is fixed; None for a Ball knee
+    axial_mm: float | None = None
 
 
 def hanging_feet(skel: Skeleton) -> list[HangingFoot]:
     """Every segment with exactly two markers whose parent chain, through Dummy joints, reaches one
-    Ball-jointed segment with markers of its own under a parent with markers (PiG's feet)."""
+    Ball- or Hinge-jointed segment with markers of its own under a parent with markers (PiG's feet
+    under a Ball knee, the demo's under a Hinge)."""
     ref = forward(skel, skel.zero_state())
     seg_R, seg_t = ref.seg2world_R[0], ref.seg2world_t[0]
     mk = ref.markers[0]
@@ -59,7 +65,7 @@ def hanging_feet(skel: Skeleton) -> list[HangingFoot]:
         while s >= 0 and int(skel.joint_type[s]) == JointType.DUMMY:
             chain.append(s)
             s = int(skel.parent[s])
-        if s < 0 or int(skel.joint_type[s]) != JointType.BALL or int(skel.parent[s]) < 0:
+        if s < 0 or int(skel.joint_type[s]) not in (JointType.BALL, JointType.HINGE) or int(skel.parent[s]) < 0:
             continue
         shank, anchor = s, int(skel.parent[s])
         between = np.flatnonzero(np.isin(seg, [shank, *chain])).astype(np.int64)
@@ -67,6 +73,9 @@ def hanging_feet(skel: Skeleton) -> list[HangingFoot]:
             continue
         knee = joint_centre(skel, shank, seg_R, seg_t)
         ankle = joint_centre(skel, f, seg_R, seg_t)
+        axial = None
+        if int(skel.joint_type[shank]) == JointType.HINGE:
+            axial = float((ankle - knee) @ knee_axis(skel, shank, seg_R[anchor]))
         out.append(HangingFoot(
             foot=f, markers=fm, shank=shank, anchor=anchor, between=between,
             shank_len=float(np.linalg.norm(ankle - knee)),
@@ -74,7 +83,16 @@ def hanging_feet(skel: Skeleton) -> list[HangingFoot]:
             pair_mm=float(np.linalg.norm(mk[fm[0]] - mk[fm[1]])),
             ankle_deg=np.array([_angle_deg(knee - ankle, mk[m] - ankle) for m in fm]),
             between_list=tuple(int(m) for m in between),
+            axial_mm=axial,
         ))
+    return out
+
+
+def knee_axis(skel: Skeleton, shank: int, anchor_R: FloatArray) -> FloatArray:
+    """World direction of the Hinge axis of ``shank`` whose parent has orientation ``anchor_R``
+    (the same for every angle of the hinge)."""
+    w = anchor_R @ skel.pre_R[shank] @ skel.axes[shank, 0]
+    out: FloatArray = w / max(float(np.linalg.norm(w)), 1e-12)
     return out
 
 
@@ -131,9 +149,12 @@ def _angle_deg(u: FloatArray, v: FloatArray) -> float:
 
 
 def find_foot(hf: HangingFoot, knee: FloatArray, near: FloatArray, points: FloatArray, available: BoolArray, *,
-              pair_tol_mm: float, reach_tol_mm: float, margin_deg: float = 10.0) -> tuple[IntArray, FloatArray] | None:
+              pair_tol_mm: float, reach_tol_mm: float, margin_deg: float = 10.0,
+              axis: FloatArray | None = None) -> tuple[IntArray, FloatArray] | None:
     """The labeling (points for the foot's two markers) that a foot hanging from ``knee`` admits
     among the available points, and of the ankle centres it implies the one nearest ``near``.
+    Under a Hinge knee (``hf.axial_mm``) with its world ``axis`` given, an ankle centre must also
+    lie at its offset along the axis, within ``reach_tol_mm``.
     Distances alone admit the same two points heel for toe as well: of several candidates the one
     whose markers sit at the ankle nearest their neutral angles from the shank's axis is taken, if
     it is nearer by ``margin_deg`` (RMS over the two) than every other; else None."""
@@ -155,6 +176,8 @@ def find_foot(hf: HangingFoot, knee: FloatArray, near: FloatArray, points: Float
             continue
         cands = ankle_centres(knee, hf.shank_len, pts[i], pts[j], float(hf.ankle_to[0]), float(hf.ankle_to[1]),
                               reach_tol_mm)
+        if axis is not None and hf.axial_mm is not None:
+            cands = [x for x in cands if abs(float((x - knee) @ axis) - hf.axial_mm) <= reach_tol_mm]
         if cands:
             best = min(cands, key=lambda x: float(np.linalg.norm(x - near)))
             axis = knee - best  # both centres give the same angles (mirror images about K, p, q)
@@ -180,9 +203,20 @@ def other_foot_fits(hf: HangingFoot, knee: FloatArray, pair: FloatArray, tol_mm:
 def swing_shank(skel: Skeleton, q_ref: FloatArray, hf: HangingFoot, ankle_now: FloatArray, ankle_new: FloatArray,
                 knee: FloatArray, anchor_R: FloatArray) -> FloatArray:
     """``q_ref`` with the shank's Ball joint turned by the least rotation about the knee that takes
-    its ankle centre from ``ankle_now`` to ``ankle_new``."""
+    its ankle centre from ``ankle_now`` to ``ankle_new``; a Hinge by the angle about its axis
+    between the two (seen along the axis)."""
     a = ankle_now - knee
     b = ankle_new - knee
+    if hf.axial_mm is not None:
+        w = knee_axis(skel, hf.shank, anchor_R)
+        a_p, b_p = a - float(a @ w) * w, b - float(b @ w) * w
+        q = q_ref.copy()
+        if min(float(np.linalg.norm(a_p)), float(np.linalg.norm(b_p))) < 1e-6:
+            return q
+        d0 = int(skel.dof_start[hf.shank])
+        q[d0] += float(np.arctan2(float(w @ np.cross(a_p, b_p)), float(a_p @ b_p)))
+        q[skel.dof_locked] = skel.dof_lock_value[skel.dof_locked]
+        return q
     na, nb = float(np.linalg.norm(a)), float(np.linalg.norm(b))
     q = q_ref.copy()
     if na < 1e-6 or nb < 1e-6:

@@ -87,6 +87,29 @@ def test_find_foot_takes_the_one_pair_that_fits_and_none_of_two() -> None:
     assert got2 is None
 
 
+def test_the_same_two_points_heel_for_toe_within_the_margin_are_taken_with_their_order_in_doubt() -> None:
+    """Heel and toe at the same distance from the ankle and at nearly the same angle from the
+    shank: the exchanged order meets every distance at the same ankle and its angles are within
+    the margin. The points are right, so they are taken, the order flagged for the swap audit; a
+    second pair of points as close is still refused."""
+    rng = np.random.default_rng(5)
+    hf0 = _foot(heel=100.0, toe=100.0, pair=120.0)
+    while True:
+        knee, ankle, heel, toe = _place(rng, hf0)
+        a_heel, a_toe = _deg(knee - ankle, heel - ankle), _deg(knee - ankle, toe - ankle)
+        if 2.0 < abs(a_heel - a_toe) < 8.0:
+            break
+    hf = _foot(heel=100.0, toe=100.0, pair=float(np.linalg.norm(heel - toe)), angles=(a_heel, a_toe))
+    points = np.vstack([heel, toe, knee + rng.uniform(-1500, 1500, (4, 3))])
+    got = find_foot(hf, knee, ankle, points, np.ones(len(points), dtype=bool), pair_tol_mm=15.0, reach_tol_mm=15.0)
+    assert got is not None
+    assert got[0].tolist() == [0, 1] and got[2]  # the right order (its angles fit best), in doubt
+    shift = np.array([0.0, 3.0, 0.0])
+    twice = np.vstack([points, heel + shift, toe + shift])
+    assert find_foot(hf, knee, ankle, twice, np.ones(len(twice), dtype=bool), pair_tol_mm=15.0,
+                     reach_tol_mm=15.0) is None
+
+
 def test_pig_models_and_the_demo_have_two_hanging_feet() -> None:
     """PiG's feet hang under a Ball knee, the demo's under a Hinge (its ankle then keeps its offset
     along the knee's axis: ``axial_mm``)."""
@@ -153,6 +176,11 @@ def test_a_foot_under_a_hinge_knee_is_found_on_the_hinge_and_its_shank_swung_the
     assert find_foot(hf, knee, ankle_now, off, avail, pair_tol_mm=15.0, reach_tol_mm=15.0, axis=axis) is None
     got = find_foot(hf, knee, ankle_now, off, avail, pair_tol_mm=15.0, reach_tol_mm=15.0)
     assert got is not None and got[0].tolist() == [0, 1]
+    # the same foot twice, a few mm apart along the axis (both on the hinge's circle, within the
+    # tolerance): two candidates, taken neither
+    twice = np.vstack([points, points[:2] + 3.0 * axis])
+    assert find_foot(hf, knee, ankle_now, twice, np.ones(len(twice), dtype=bool), pair_tol_mm=15.0,
+                     reach_tol_mm=15.0, axis=axis) is None
 
 
 def test_a_cloud_of_thousands_about_the_knee_is_not_searched() -> None:

@@ -1233,13 +1233,16 @@ class Labeler:
                             axis=axis)
             if got is None:
                 continue
-            cl, ankle = got
+            cl, ankle, tie = got
             if self._another_foot_fits(hf, points[cl], [(t, fit, lab), *others]):
                 continue  # another foot's points fit this one as well (feet close together): ambiguous
             taken[fl[fl >= 0]] = False
             lab[hf.markers] = cl
             taken[cl] = True
             self.stats["segment_searches_found"] += 1
+            if tie:
+                t.order_tie[hf.markers] = True  # heel or toe: the pair's swap audit decides
+                self._order_ties_due(t, 1)
             q0 = np.asarray(fit.q if q_out is None else q_out, dtype=np.float64)
             q_out = swing_shank(skel, q0, hf, ankle_now, ankle, knee, seg_R[hf.anchor])
         return q_out

@@ -150,14 +150,18 @@ def _angle_deg(u: FloatArray, v: FloatArray) -> float:
 
 def find_foot(hf: HangingFoot, knee: FloatArray, near: FloatArray, points: FloatArray, available: BoolArray, *,
               pair_tol_mm: float, reach_tol_mm: float, margin_deg: float = 10.0,
-              axis: FloatArray | None = None) -> tuple[IntArray, FloatArray] | None:
+              axis: FloatArray | None = None) -> tuple[IntArray, FloatArray, bool] | None:
     """The labeling (points for the foot's two markers) that a foot hanging from ``knee`` admits
     among the available points, and of the ankle centres it implies the one nearest ``near``.
     Under a Hinge knee (``hf.axial_mm``) with its world ``axis`` given, an ankle centre must also
     lie at its offset along the axis, within ``reach_tol_mm``.
     Distances alone admit the same two points heel for toe as well: of several candidates the one
     whose markers sit at the ankle nearest their neutral angles from the shank's axis is taken, if
-    it is nearer by ``margin_deg`` (RMS over the two) than every other; else None."""
+    it is nearer by ``margin_deg`` (RMS over the two) than every other; else None. When the one
+    within the margin is the same two points in the other order (the demo's heel and toe sit at
+    127° and 112° from the shank, so the angles seldom tell), the points are taken with their order
+    in doubt, for the pair's swap audit to settle by fit. Returns (points, ankle centre, whether
+    the order is in doubt)."""
     idx = np.flatnonzero(available)
     # a point farther from the knee than the shank and a marker's ankle distance together is out
     reach = np.linalg.norm(points[idx] - knee, axis=1)
@@ -180,16 +184,21 @@ def find_foot(hf: HangingFoot, knee: FloatArray, near: FloatArray, points: Float
             cands = [x for x in cands if abs(float((x - knee) @ axis) - hf.axial_mm) <= reach_tol_mm]
         if cands:
             best = min(cands, key=lambda x: float(np.linalg.norm(x - near)))
-            axis = knee - best  # both centres give the same angles (mirror images about K, p, q)
-            dev = np.array([_angle_deg(axis, pts[i] - best), _angle_deg(axis, pts[j] - best)]) - hf.ankle_deg
+            up = knee - best  # both centres give the same angles (mirror images about K, p, q)
+            dev = np.array([_angle_deg(up, pts[i] - best), _angle_deg(up, pts[j] - best)]) - hf.ankle_deg
             found.append((float(np.sqrt(np.mean(dev * dev))), int(idx[i]), int(idx[j]), best))
     if not found:
         return None
     found.sort(key=lambda x: x[0])
+    tie = False
     if len(found) > 1 and found[1][0] - found[0][0] < margin_deg:
-        return None
+        if {found[1][1], found[1][2]} != {found[0][1], found[0][2]}:
+            return None  # two sets of points: ambiguous
+        if len(found) > 2 and found[2][0] - found[0][0] < margin_deg:
+            return None
+        tie = True
     _, a, b, ankle = found[0]
-    return np.array([a, b], dtype=np.int64), ankle
+    return np.array([a, b], dtype=np.int64), ankle, tie
 
 
 def other_foot_fits(hf: HangingFoot, knee: FloatArray, pair: FloatArray, tol_mm: float) -> bool:

@@ -224,3 +224,43 @@ def test_a_pair_another_foot_could_hang_from_its_own_knee_is_refused() -> None:
     lab[right.markers] = -1
     assert labeler._another_foot_fits(left, pair, [(track, track.fit, lab)])
     assert not labeler._another_foot_fits(right, pair, [(track, track.fit, lab)])  # the left foot is labeled
+
+
+def test_a_hinged_segment_is_found_by_one_marker_on_its_circle_and_only_when_alone() -> None:
+    """The demo's left tibia, its knee bent 0.6 rad from where the fit holds it: LTIB's point is
+    found on its circle about the knee's axis, at the angle the knee turned. A second point on a
+    circle (LANK's, in view too) makes it ambiguous; a point off the circle by more than the
+    tolerance is not taken, nor one turned further than the bound."""
+    from vststream.kinematics import compile as compile_model
+    from vststream.kinematics import forward
+    from vststream.labeling.limbs import find_on_ring, hinge_rings, joint_centre, knee_axis
+    from vststream.template import load_demo
+
+    skel = compile_model(load_demo())
+    ring = next(r for r in hinge_rings(skel, 45.0) if skel.segment_names[r.seg] == "LeftTibia")
+    names = [skel.marker_names[m] for m in ring.markers]
+    assert names == ["LTIB", "LANK"]
+    q0 = skel.zero_state()
+    q1 = q0.copy()
+    q1[int(skel.dof_start[ring.seg])] += 0.6
+    held, bent = forward(skel, q0), forward(skel, q1)
+    R0, t0 = held.seg2world_R[0], held.seg2world_t[0]
+    centre = joint_centre(skel, ring.seg, R0, t0)
+    axis = knee_axis(skel, ring.seg, R0[ring.parent])
+    pred = held.markers[0][ring.markers]
+    true = bent.markers[0][ring.markers]
+    rng = np.random.default_rng(4)
+    ghosts = centre + rng.uniform(-1500, 1500, (6, 3))
+    points = np.vstack([ghosts[:3], true[0], ghosts[3:]])
+    avail = np.ones(len(points), dtype=bool)
+    got = find_on_ring(ring, centre, axis, pred, points, avail, tol_mm=10.0, max_turn_rad=np.radians(90.0))
+    assert got is not None
+    k, pt, ang = got
+    assert (k, pt) == (0, 3) and ang == pytest.approx(0.6, abs=1e-9)
+    both = np.vstack([points, true[1]])
+    assert find_on_ring(ring, centre, axis, pred, both, np.ones(len(both), dtype=bool), tol_mm=10.0,
+                        max_turn_rad=np.radians(90.0)) is None
+    off = points.copy()
+    off[3] += 15.0 * axis  # 15 mm along the axis: off the circle
+    assert find_on_ring(ring, centre, axis, pred, off, avail, tol_mm=10.0, max_turn_rad=np.radians(90.0)) is None
+    assert find_on_ring(ring, centre, axis, pred, points, avail, tol_mm=10.0, max_turn_rad=np.radians(30.0)) is None

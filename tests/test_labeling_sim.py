@@ -214,6 +214,32 @@ def test_a_foot_under_a_hidden_shank_and_a_hinge_knee_is_found_about_the_knee(de
     assert missed[False] >= 30, missed
 
 
+def test_a_hinged_shank_is_found_by_its_one_marker_in_view(demo: Skeleton) -> None:
+    """30 % occlusion, seed 3, frames 285-308: of the left tibia only LTIB is in view (LANK hidden),
+    its thigh labeled. The group search about the knee needs two markers, and the held tibia put
+    LTIB 23-32 mm from its point, outside the gates: missed on 24 frames, and LTOE below it too.
+    LTIB runs on a circle about the knee's axis; its point, the one free point on that circle,
+    is found (``LabelerConfig.ring_search``) and the foot follows."""
+    cfg = preset("stress-occlusion", frames=309, seed=3)
+    tib = list(demo.marker_names).index("LTIB")
+    missed = {}
+    for search in (True, False):
+        sim = Simulator(demo, cfg)
+        proc = FrameProcessor([("S", demo)], rate_hz=cfg.rate_hz, config=LabelerConfig(ring_search=search))
+        n = 0
+        for i in range(309):
+            f = sim.frame(i)
+            proc.process(f.to_marker_frame())
+            if i >= 285:
+                want = wanted_points(f.point_subject, f.point_marker, 0, demo.n_markers)[tib]
+                assert want >= 0  # LTIB is in view
+                n += int(proc.last_labels[0][tib] != want)
+        missed[search] = n
+        assert proc.stats["errors"] == 0
+        assert (proc.stats["ring_searches_found"] > 0) == search
+    assert missed == {True: 0, False: 24}, missed
+
+
 def test_two_subjects_close_together(demo: Skeleton) -> None:
     """Same model twice, 1 m apart, walking side by side: no point claimed twice (checked every
     frame in _run), both tracked, losses recovered."""

@@ -113,8 +113,11 @@ from vststream.labeling.kernels import (
 )
 from vststream.labeling.limbs import (
     HangingFoot,
+    HingeRing,
     find_foot,
+    find_on_ring,
     hanging_feet,
+    hinge_rings,
     joint_centre,
     knee_axis,
     other_foot_fits,
@@ -213,6 +216,15 @@ class LabelerConfig:
     #: points heel for toe, often) the one nearest its neutral angles at the ankle, if clearly so.
     foot_search: bool = True
     foot_tol_mm: float = 15.0
+    #: A Hinge-jointed segment with two or more markers (the demo's tibia, forearm), all of them
+    #: unseen for reacq_after_frames, its parent posed by labels of its own: each marker runs on a
+    #: circle about the joint's axis, and a single free point on one of them (within ring_tol_mm,
+    #: turned at most ring_max_turn_deg from the prediction) is taken when it is the only one
+    #: (``limbs.find_on_ring``); the group search about the joint centre needs two.
+    ring_search: bool = True
+    ring_tol_mm: float = 10.0
+    ring_max_turn_deg: float = 90.0
+    ring_min_radius_mm: float = 45.0
     #: a labeled Free-jointed child turned more than free_flip_deg from its neutral orientation
     #: relative to its parent (a head labeled back to front) is re-matched every free_flip_every
     #: frames (staggered); a rigid labeling within free_flip_accept_deg of neutral replaces it.
@@ -404,6 +416,8 @@ class _Track:
     root_clusters: list[tuple[int, IntArray]] = field(default_factory=list)  # Free roots with >= 3 markers
     root_cluster_markers: tuple[int, ...] = ()  # all their markers, as ints (checked every frame)
     hanging_feet: list[HangingFoot] = field(default_factory=list)  # feet under a Ball or Hinge shank (limbs.py)
+    hinge_rings: list[HingeRing] = field(default_factory=list)  # Hinge segments searched by one marker (limbs.py)
+    ring_lists: tuple[tuple[int, ...], ...] = ()  # each one's segment's markers, as ints (checked every frame)
     pair_a: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # marker pairs on one rigid body
     pair_b: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     pair_d: FloatArray = field(default_factory=lambda: np.zeros(0))  # their model distance (mm)
@@ -616,6 +630,7 @@ class Labeler:
             "swaps_fixed": 0,
             "swap_audits": 0,
             "root_matches_undone": 0,
+            "ring_searches_found": 0,
             "order_ties": 0,
             "gap_boots": 0,
             "gap_boots_found": 0,
@@ -660,6 +675,7 @@ class Labeler:
         joint_rel0 = np.ascontiguousarray(np.einsum("jki,jkl->jil", ref_R[joint_parent], ref_R[joint_seg]))
         turn = _turn_pairs(skel, groups, sym)
         pairs = sym + turn
+        rings = hinge_rings(skel, self.config.ring_min_radius_mm) if self.config.ring_search else []
         return _Track(
             name=name,
             free_children=free_children,
@@ -667,6 +683,8 @@ class Labeler:
             root_clusters=root_clusters,
             root_cluster_markers=tuple(int(m) for _, sm in root_clusters for m in sm),
             hanging_feet=hanging_feet(skel) if self.config.foot_search else [],
+            hinge_rings=rings,
+            ring_lists=tuple(tuple(int(m) for m in seg_markers[r.seg]) for r in rings),
             pair_a=pair_a,
             pair_b=pair_b,
             pair_d=pair_d,
@@ -929,6 +947,10 @@ class Labeler:
                     q_foot = self._search_hanging_feet(self.tracks[i], labels[i], fits1[i], points, taken, others)
                     if q_foot is not None:
                         chain_q[i] = q_foot
+                if self.tracks[i].hinge_rings:
+                    q_ring = self._search_hinge_rings(self.tracks[i], labels[i], fits1[i], points, taken, chain_q.get(i))
+                    if q_ring is not None:
+                        chain_q[i] = q_ring
                 q_chain = self._search_lost_chains(self.tracks[i], labels[i], fits1[i], points, taken)
                 if q_chain is None:
                     q_chain = self._audit_swaps(self.tracks[i], labels[i], fits1[i], points)
@@ -1245,6 +1267,50 @@ class Labeler:
                 self._order_ties_due(t, 1)
             q0 = np.asarray(fit.q if q_out is None else q_out, dtype=np.float64)
             q_out = swing_shank(skel, q0, hf, ankle_now, ankle, knee, seg_R[hf.anchor])
+        return q_out
+
+    def _search_hinge_rings(self, t: _Track, lab: IntArray, fit: Any, points: FloatArray, taken: BoolArray,
+                            q_from: FloatArray | None) -> FloatArray | None:
+        """A Hinge-jointed segment with none of its markers labeled, all unseen a while, its parent
+        posed by labels of its own: the one free point on one of its markers' circles about the
+        joint's axis is labeled that marker (``limbs.find_on_ring``), and fit 2 starts from the
+        hinge turned onto it. Returns that state, or None."""
+        due = [g for g, ms in enumerate(t.ring_lists) if lab[ms[0]] < 0 and all(lab[m] < 0 for m in ms[1:])]
+        if not due:
+            return None  # the common case: every ring segment has a marker labeled
+        cfg = self.config
+        skel = t.skel
+        q_out: FloatArray | None = None
+        seg_R: FloatArray | None = None
+        for g in due:
+            r = t.hinge_rings[g]
+            miss = int(t.miss[r.markers].min())
+            if miss < cfg.reacq_after_frames or (
+                    miss > cfg.long_lost_frames and (self._frame_index + g) % max(cfg.long_lost_every, 1)):
+                continue  # unseen for long: searched every long_lost_every frames (staggered)
+            pm = t.seg_markers[r.parent]
+            p0, n_p = int(skel.dof_start[r.parent]), int(skel.dof_count[r.parent])
+            det = np.asarray(fit.dof_determined, dtype=np.bool_)
+            if int(lab[pm].max()) < 0 or not det[p0 : p0 + n_p].all():
+                continue  # the parent has to be posed, by labels of its own
+            if seg_R is None:
+                seg_R = np.asarray(fit.seg2world_R, dtype=np.float64)
+                seg_t = np.asarray(fit.seg2world_t, dtype=np.float64)
+            centre = joint_centre(skel, r.seg, seg_R, seg_t)
+            axis = knee_axis(skel, r.seg, seg_R[r.parent])
+            pred = np.asarray(fit.model_markers, dtype=np.float64)[r.markers]
+            got = find_on_ring(r, centre, axis, pred, points, ~taken, tol_mm=cfg.ring_tol_mm,
+                               max_turn_rad=float(np.radians(cfg.ring_max_turn_deg)))
+            if got is None:
+                continue
+            k, pt, ang = got
+            lab[r.markers[k]] = pt
+            taken[pt] = True
+            self.stats["ring_searches_found"] += 1
+            q = np.asarray(fit.q if q_out is None and q_from is None else (q_out if q_out is not None else q_from),
+                           dtype=np.float64).copy()
+            q[int(skel.dof_start[r.seg])] += ang
+            q_out = q
         return q_out
 
     def _another_foot_fits(self, hf: HangingFoot, pair: FloatArray, tracks: Sequence[tuple[_Track, Any, IntArray]]) -> bool:

@@ -242,3 +242,71 @@ def swing_shank(skel: Skeleton, q_ref: FloatArray, hf: HangingFoot, ankle_now: F
     q[d0 : d0 + 3] = matrix_to_helical(jr.T @ turn @ jr @ helical_to_matrix(q_ref[d0 : d0 + 3]))
     q[skel.dof_locked] = skel.dof_lock_value[skel.dof_locked]
     return q
+
+
+@dataclass(frozen=True, slots=True)
+class HingeRing:
+    """A segment with two or more markers on a Hinge joint under a parent with markers (the demo's
+    tibia and forearm). Its joint turns it about one axis fixed in the parent, so each of its
+    markers runs on a circle about the joint centre: a fixed offset along the axis and a fixed
+    distance from it, whatever the angle."""
+
+    seg: int
+    parent: int
+    markers: IntArray  # (k,) the segment's markers
+    axial_mm: FloatArray  # (k,) each marker's offset along the axis from the joint centre
+    radius_mm: FloatArray  # (k,) its distance from the axis
+
+
+def hinge_rings(skel: Skeleton, min_radius_mm: float) -> list[HingeRing]:
+    """Every Hinge-jointed segment with two or more markers under a parent with markers; of its
+    markers, those at least ``min_radius_mm`` from the axis (nearer, the angle is ill-told)."""
+    ref = forward(skel, skel.zero_state())
+    seg_R, seg_t = ref.seg2world_R[0], ref.seg2world_t[0]
+    mk = ref.markers[0]
+    out = []
+    for s in range(skel.n_segments):
+        p = int(skel.parent[s])
+        sm = np.flatnonzero(skel.marker_segment == s).astype(np.int64)
+        if (int(skel.joint_type[s]) != JointType.HINGE or p < 0 or sm.size < 2
+                or not (skel.marker_segment == p).any() or bool(skel.dof_locked[int(skel.dof_start[s])])):
+            continue
+        c = joint_centre(skel, s, seg_R, seg_t)
+        w = knee_axis(skel, s, seg_R[p])
+        d = mk[sm] - c
+        ax = d @ w
+        rad = np.linalg.norm(d - ax[:, None] * w[None, :], axis=1)
+        keep = rad >= min_radius_mm
+        if keep.any():
+            out.append(HingeRing(seg=s, parent=p, markers=sm[keep], axial_mm=ax[keep], radius_mm=rad[keep]))
+    return out
+
+
+def find_on_ring(ring: HingeRing, centre: FloatArray, axis: FloatArray, pred: FloatArray, points: FloatArray,
+                 available: BoolArray, *, tol_mm: float, max_turn_rad: float) -> tuple[int, int, float] | None:
+    """The one available point on one of ``ring``'s circles (within ``tol_mm`` of its offset along
+    ``axis`` and of its distance from it), turned at most ``max_turn_rad`` about the axis from where
+    that marker is predicted (``pred``, (k, 3)): (marker index in ``ring.markers``, point, angle
+    from the prediction to the point). None when no point, or more than one (marker, point) pair,
+    qualifies: a single point on a circle is taken only when nothing else could be."""
+    idx = np.flatnonzero(available)
+    if idx.size == 0 or idx.size > CLUSTER_MAX_POINTS:
+        return None
+    d = points[idx] - centre
+    ax = d @ axis
+    radial = d - ax[:, None] * axis[None, :]
+    rad = np.sqrt(np.einsum("ij,ij->i", radial, radial))
+    on = (np.abs(ax[None, :] - ring.axial_mm[:, None]) <= tol_mm) & (np.abs(rad[None, :] - ring.radius_mm[:, None]) <= tol_mm)
+    ks, js = np.nonzero(on)
+    hit: tuple[int, int, float] | None = None
+    for k, j in zip(ks.tolist(), js.tolist(), strict=True):
+        u = pred[k] - centre
+        u = u - float(u @ axis) * axis
+        v = radial[j]
+        ang = float(np.arctan2(float(axis @ np.cross(u, v)), float(u @ v)))
+        if abs(ang) > max_turn_rad:
+            continue
+        if hit is not None:
+            return None  # two candidates: ambiguous
+        hit = (k, int(idx[j]), ang)
+    return hit

@@ -117,7 +117,9 @@ class FrameProcessor:
         ``pose_reinits`` count three of the reasons; ``pose_repairs``: a fit turning a joint that far
         refitted instead, its labels kept); ``lost_events`` (a segment dropped because
         its residuals blew up); ``reacquisitions`` (a segment unseen for a while labeled again);
-        ``segment_searches_found`` (lost groups found by the joint-centre search); ``audit_relabels``;
+        ``segment_searches_found`` (lost groups found by the joint-centre search); ``ring_searches_found``
+        (a Hinge-jointed segment found by its one marker in view, on its circle); ``root_matches_undone``
+        (a root audit's cluster put back to its one label); ``audit_relabels``;
         ``lone_labels_taken`` (a group's only label, which nothing rigid confirmed, taken back by a
         rigid labeling of another group: a heel booted on the ankle's point);
         ``rigid_drops`` (labels breaking their rigid body's distances); ``swap_audits`` /

@@ -6,6 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from vststream.kinematics.forward import Poses
+from vststream.kinematics.tree import Skeleton
 from vststream.labeling.limbs import HangingFoot, ankle_centres, find_foot, hanging_feet
 
 
@@ -87,6 +89,16 @@ def test_find_foot_takes_the_one_pair_that_fits_and_none_of_two() -> None:
     assert got2 is None
 
 
+def _bent(skel: Skeleton, seg: int, angle: float) -> tuple[np.ndarray, np.ndarray, Poses, Poses]:
+    """The reference state, the same with ``seg``'s Hinge turned by ``angle`` (rad), and their poses."""
+    from vststream.kinematics import forward
+
+    q0 = skel.zero_state()
+    q1 = q0.copy()
+    q1[int(skel.dof_start[seg])] += angle
+    return q0, q1, forward(skel, q0), forward(skel, q1)
+
+
 def test_the_same_two_points_heel_for_toe_within_the_margin_are_taken_with_their_order_in_doubt() -> None:
     """Heel and toe at the same distance from the ankle and at nearly the same angle from the
     shank: the exchanged order meets every distance at the same ankle and its angles are within
@@ -148,10 +160,7 @@ def test_a_foot_under_a_hinge_knee_is_found_on_the_hinge_and_its_shank_swung_the
 
     skel = compile_model(load_demo())
     hf = next(h for h in hanging_feet(skel) if skel.marker_names[int(h.markers[0])] == "LHEE")
-    q0 = skel.zero_state()
-    q1 = q0.copy()
-    q1[int(skel.dof_start[hf.shank])] += 0.7
-    ref, bent = forward(skel, q0), forward(skel, q1)
+    q0, q1, ref, bent = _bent(skel, hf.shank, 0.7)
     R0, t0 = ref.seg2world_R[0], ref.seg2world_t[0]
     knee = joint_centre(skel, hf.shank, R0, t0)
     ankle_now = joint_centre(skel, hf.foot, R0, t0)
@@ -232,7 +241,6 @@ def test_a_hinged_segment_is_found_by_one_marker_on_its_circle_and_only_when_alo
     circle (LANK's, in view too) makes it ambiguous; a point off the circle by more than the
     tolerance is not taken, nor one turned further than the bound."""
     from vststream.kinematics import compile as compile_model
-    from vststream.kinematics import forward
     from vststream.labeling.limbs import find_on_ring, hinge_rings, joint_centre, knee_axis
     from vststream.template import load_demo
 
@@ -240,10 +248,7 @@ def test_a_hinged_segment_is_found_by_one_marker_on_its_circle_and_only_when_alo
     ring = next(r for r in hinge_rings(skel, 45.0) if skel.segment_names[r.seg] == "LeftTibia")
     names = [skel.marker_names[m] for m in ring.markers]
     assert names == ["LTIB", "LANK"]
-    q0 = skel.zero_state()
-    q1 = q0.copy()
-    q1[int(skel.dof_start[ring.seg])] += 0.6
-    held, bent = forward(skel, q0), forward(skel, q1)
+    _, _, held, bent = _bent(skel, ring.seg, 0.6)
     R0, t0 = held.seg2world_R[0], held.seg2world_t[0]
     centre = joint_centre(skel, ring.seg, R0, t0)
     axis = knee_axis(skel, ring.seg, R0[ring.parent])

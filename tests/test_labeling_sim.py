@@ -15,7 +15,7 @@ from vststream.kinematics import compile as compile_model
 from vststream.labeling.labeler import LabelerConfig
 from vststream.labeling.processor import FrameProcessor
 from vststream.labeling.score import SubjectScore, noise_floor_mm, wanted_points
-from vststream.sim import Simulator, preset
+from vststream.sim import SimConfig, Simulator, preset
 from vststream.template import load_demo
 
 BOOT_FRAMES = 120  # 0.5 s at 240 Hz
@@ -187,6 +187,25 @@ def test_a_root_match_on_ghosts_is_undone(demo: Skeleton) -> None:
     assert max(bad.values(), default=0) >= 20, bad  # the episode: without the undo, it is back
 
 
+def _frames_missing(skel: Skeleton, cfg: SimConfig, watch: list[int], start: int,
+                    config: LabelerConfig) -> tuple[int, FrameProcessor]:
+    """Frames from ``start`` to the end of ``cfg``'s take on which a marker of ``watch`` (each in
+    view there) is unlabeled or labeled wrong."""
+    assert cfg.frames is not None
+    sim = Simulator(skel, cfg)
+    proc = FrameProcessor([("S", skel)], rate_hz=cfg.rate_hz, config=config)
+    n = 0
+    for i in range(cfg.frames):
+        f = sim.frame(i)
+        proc.process(f.to_marker_frame())
+        if i >= start:
+            want = wanted_points(f.point_subject, f.point_marker, 0, skel.n_markers)[watch]
+            assert (want >= 0).all(), f"frame {i}: a watched marker is hidden"
+            n += int((proc.last_labels[0][watch] != want).any())
+    assert proc.stats["errors"] == 0
+    return n, proc
+
+
 def test_a_foot_under_a_hidden_shank_and_a_hinge_knee_is_found_about_the_knee(demo: Skeleton) -> None:
     """30 % occlusion, seed 1: LHEE and LTOE come back at frame 846 while LTIB and LANK stay hidden
     to frame 884. The demo's knee is a Hinge, its tibia held while the real one swings: the held
@@ -196,20 +215,7 @@ def test_a_foot_under_a_hidden_shank_and_a_hinge_knee_is_found_about_the_knee(de
     cfg = preset("stress-occlusion", frames=885, seed=1)
     names = list(demo.marker_names)
     foot = [names.index("LHEE"), names.index("LTOE")]
-    missed = {}
-    for search in (True, False):
-        sim = Simulator(demo, cfg)
-        proc = FrameProcessor([("S", demo)], rate_hz=cfg.rate_hz, config=LabelerConfig(foot_search=search))
-        n = 0
-        for i in range(885):
-            f = sim.frame(i)
-            proc.process(f.to_marker_frame())
-            if i >= 846:
-                want = wanted_points(f.point_subject, f.point_marker, 0, demo.n_markers)[foot]
-                assert (want >= 0).all()  # the foot is in view
-                n += int((proc.last_labels[0][foot] != want).any())
-        missed[search] = n
-        assert proc.stats["errors"] == 0
+    missed = {on: _frames_missing(demo, cfg, foot, 846, LabelerConfig(foot_search=on))[0] for on in (True, False)}
     assert missed[True] <= 5, missed  # frames 846-850: the thigh hidden as well, nothing to search from
     assert missed[False] >= 30, missed
 
@@ -221,22 +227,11 @@ def test_a_hinged_shank_is_found_by_its_one_marker_in_view(demo: Skeleton) -> No
     LTIB runs on a circle about the knee's axis; its point, the one free point on that circle,
     is found (``LabelerConfig.ring_search``) and the foot follows."""
     cfg = preset("stress-occlusion", frames=309, seed=3)
-    tib = list(demo.marker_names).index("LTIB")
+    tib = [list(demo.marker_names).index("LTIB")]
     missed = {}
-    for search in (True, False):
-        sim = Simulator(demo, cfg)
-        proc = FrameProcessor([("S", demo)], rate_hz=cfg.rate_hz, config=LabelerConfig(ring_search=search))
-        n = 0
-        for i in range(309):
-            f = sim.frame(i)
-            proc.process(f.to_marker_frame())
-            if i >= 285:
-                want = wanted_points(f.point_subject, f.point_marker, 0, demo.n_markers)[tib]
-                assert want >= 0  # LTIB is in view
-                n += int(proc.last_labels[0][tib] != want)
-        missed[search] = n
-        assert proc.stats["errors"] == 0
-        assert (proc.stats["ring_searches_found"] > 0) == search
+    for on in (True, False):
+        missed[on], proc = _frames_missing(demo, cfg, tib, 285, LabelerConfig(ring_search=on))
+        assert (proc.stats["ring_searches_found"] > 0) == on
     assert missed == {True: 0, False: 24}, missed
 
 

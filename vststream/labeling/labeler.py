@@ -1280,6 +1280,7 @@ class Labeler:
             return None  # the common case: every ring segment has a marker labeled
         cfg = self.config
         skel = t.skel
+        det = np.asarray(fit.dof_determined, dtype=np.bool_)
         q_out: FloatArray | None = None
         seg_R: FloatArray | None = None
         for g in due:
@@ -1290,7 +1291,6 @@ class Labeler:
                 continue  # unseen for long: searched every long_lost_every frames (staggered)
             pm = t.seg_markers[r.parent]
             p0, n_p = int(skel.dof_start[r.parent]), int(skel.dof_count[r.parent])
-            det = np.asarray(fit.dof_determined, dtype=np.bool_)
             if int(lab[pm].max()) < 0 or not det[p0 : p0 + n_p].all():
                 continue  # the parent has to be posed, by labels of its own
             if seg_R is None:
@@ -1307,10 +1307,9 @@ class Labeler:
             lab[r.markers[k]] = pt
             taken[pt] = True
             self.stats["ring_searches_found"] += 1
-            q = np.asarray(fit.q if q_out is None and q_from is None else (q_out if q_out is not None else q_from),
-                           dtype=np.float64).copy()
-            q[int(skel.dof_start[r.seg])] += ang
-            q_out = q
+            start = q_out if q_out is not None else (q_from if q_from is not None else fit.q)
+            q_out = np.array(start, dtype=np.float64)  # a copy: the hinge turned onto the found point
+            q_out[int(skel.dof_start[r.seg])] += ang
         return q_out
 
     def _another_foot_fits(self, hf: HangingFoot, pair: FloatArray, tracks: Sequence[tuple[_Track, Any, IntArray]]) -> bool:

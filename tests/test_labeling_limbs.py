@@ -155,7 +155,7 @@ def test_a_foot_under_a_hinge_knee_is_found_on_the_hinge_and_its_shank_swung_the
     from vststream.geometry.rotations import helical_to_matrix
     from vststream.kinematics import compile as compile_model
     from vststream.kinematics import forward
-    from vststream.labeling.limbs import joint_centre, knee_axis, swing_shank
+    from vststream.labeling.limbs import hinge_axis, joint_centre, swing_shank
     from vststream.template import load_demo
 
     skel = compile_model(load_demo())
@@ -166,7 +166,7 @@ def test_a_foot_under_a_hinge_knee_is_found_on_the_hinge_and_its_shank_swung_the
     ankle_now = joint_centre(skel, hf.foot, R0, t0)
     ankle_bent = joint_centre(skel, hf.foot, bent.seg2world_R[0], bent.seg2world_t[0])
     assert np.linalg.norm(ankle_bent - ankle_now) > 200.0
-    axis = knee_axis(skel, hf.shank, R0[hf.anchor])
+    axis = hinge_axis(skel, hf.shank, R0[hf.anchor])
     rng = np.random.default_rng(3)
     points = np.vstack([bent.markers[0][hf.markers], knee + rng.uniform(-1500, 1500, (5, 3))])
     avail = np.ones(len(points), dtype=bool)
@@ -241,7 +241,7 @@ def test_a_hinged_segment_is_found_by_one_marker_on_its_circle_and_only_when_alo
     circle (LANK's, in view too) makes it ambiguous; a point off the circle by more than the
     tolerance is not taken, nor one turned further than the bound."""
     from vststream.kinematics import compile as compile_model
-    from vststream.labeling.limbs import find_on_ring, hinge_rings, joint_centre, knee_axis
+    from vststream.labeling.limbs import find_on_ring, hinge_axis, hinge_rings, joint_centre
     from vststream.template import load_demo
 
     skel = compile_model(load_demo())
@@ -251,7 +251,7 @@ def test_a_hinged_segment_is_found_by_one_marker_on_its_circle_and_only_when_alo
     _, _, held, bent = _bent(skel, ring.seg, 0.6)
     R0, t0 = held.seg2world_R[0], held.seg2world_t[0]
     centre = joint_centre(skel, ring.seg, R0, t0)
-    axis = knee_axis(skel, ring.seg, R0[ring.parent])
+    axis = hinge_axis(skel, ring.seg, R0[ring.parent])
     pred = held.markers[0][ring.markers]
     true = bent.markers[0][ring.markers]
     rng = np.random.default_rng(4)

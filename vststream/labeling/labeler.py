@@ -117,9 +117,9 @@ from vststream.labeling.limbs import (
     find_foot,
     find_on_ring,
     hanging_feet,
+    hinge_axis,
     hinge_rings,
     joint_centre,
-    knee_axis,
     other_foot_fits,
     swing_shank,
 )
@@ -1250,7 +1250,7 @@ class Labeler:
             ankle_now = joint_centre(skel, hf.foot, seg_R, seg_t)
             avail = ~taken
             avail[fl[fl >= 0]] = True
-            axis = None if hf.axial_mm is None else knee_axis(skel, hf.shank, seg_R[hf.anchor])
+            axis = None if hf.axial_mm is None else hinge_axis(skel, hf.shank, seg_R[hf.anchor])
             got = find_foot(hf, knee, ankle_now, points, avail, pair_tol_mm=cfg.foot_tol_mm, reach_tol_mm=cfg.foot_tol_mm,
                             axis=axis)
             if got is None:
@@ -1297,7 +1297,7 @@ class Labeler:
                 seg_R = np.asarray(fit.seg2world_R, dtype=np.float64)
                 seg_t = np.asarray(fit.seg2world_t, dtype=np.float64)
             centre = joint_centre(skel, r.seg, seg_R, seg_t)
-            axis = knee_axis(skel, r.seg, seg_R[r.parent])
+            axis = hinge_axis(skel, r.seg, seg_R[r.parent])
             pred = np.asarray(fit.model_markers, dtype=np.float64)[r.markers]
             got = find_on_ring(r, centre, axis, pred, points, ~taken, tol_mm=cfg.ring_tol_mm,
                                max_turn_rad=float(np.radians(cfg.ring_max_turn_deg)))

@@ -75,7 +75,7 @@ def hanging_feet(skel: Skeleton) -> list[HangingFoot]:
         ankle = joint_centre(skel, f, seg_R, seg_t)
         axial = None
         if int(skel.joint_type[shank]) == JointType.HINGE:
-            axial = float((ankle - knee) @ knee_axis(skel, shank, seg_R[anchor]))
+            axial = float((ankle - knee) @ hinge_axis(skel, shank, seg_R[anchor]))
         out.append(HangingFoot(
             foot=f, markers=fm, shank=shank, anchor=anchor, between=between,
             shank_len=float(np.linalg.norm(ankle - knee)),
@@ -88,12 +88,22 @@ def hanging_feet(skel: Skeleton) -> list[HangingFoot]:
     return out
 
 
-def knee_axis(skel: Skeleton, shank: int, anchor_R: FloatArray) -> FloatArray:
-    """World direction of the Hinge axis of ``shank`` whose parent has orientation ``anchor_R``
-    (the same for every angle of the hinge)."""
-    w = anchor_R @ skel.pre_R[shank] @ skel.axes[shank, 0]
+def hinge_axis(skel: Skeleton, seg: int, parent_R: FloatArray) -> FloatArray:
+    """World direction of the Hinge axis of ``seg`` (a knee's, an elbow's) whose parent has
+    orientation ``parent_R`` (the same for every angle of the hinge)."""
+    w = parent_R @ skel.pre_R[seg] @ skel.axes[seg, 0]
     out: FloatArray = w / max(float(np.linalg.norm(w)), 1e-12)
     return out
+
+
+def turn_about(axis: FloatArray, a: FloatArray, b: FloatArray) -> float:
+    """The signed angle (rad) that turns ``a`` onto ``b`` about the unit ``axis``, both seen along
+    it (their parts across the axis); 0 when either lies on the axis."""
+    a_p = a - float(a @ axis) * axis
+    b_p = b - float(b @ axis) * axis
+    if min(float(np.linalg.norm(a_p)), float(np.linalg.norm(b_p))) < 1e-6:
+        return 0.0
+    return float(np.arctan2(float(axis @ np.cross(a_p, b_p)), float(a_p @ b_p)))
 
 
 def joint_centre(skel: Skeleton, s: int, seg_R: FloatArray, seg_t: FloatArray) -> FloatArray:
@@ -217,13 +227,8 @@ def swing_shank(skel: Skeleton, q_ref: FloatArray, hf: HangingFoot, ankle_now: F
     a = ankle_now - knee
     b = ankle_new - knee
     if hf.axial_mm is not None:
-        w = knee_axis(skel, hf.shank, anchor_R)
-        a_p, b_p = a - float(a @ w) * w, b - float(b @ w) * w
         q = q_ref.copy()
-        if min(float(np.linalg.norm(a_p)), float(np.linalg.norm(b_p))) < 1e-6:
-            return q
-        d0 = int(skel.dof_start[hf.shank])
-        q[d0] += float(np.arctan2(float(w @ np.cross(a_p, b_p)), float(a_p @ b_p)))
+        q[int(skel.dof_start[hf.shank])] += turn_about(hinge_axis(skel, hf.shank, anchor_R), a, b)
         q[skel.dof_locked] = skel.dof_lock_value[skel.dof_locked]
         return q
     na, nb = float(np.linalg.norm(a)), float(np.linalg.norm(b))
@@ -272,7 +277,7 @@ def hinge_rings(skel: Skeleton, min_radius_mm: float) -> list[HingeRing]:
                 or not (skel.marker_segment == p).any() or bool(skel.dof_locked[int(skel.dof_start[s])])):
             continue
         c = joint_centre(skel, s, seg_R, seg_t)
-        w = knee_axis(skel, s, seg_R[p])
+        w = hinge_axis(skel, s, seg_R[p])
         d = mk[sm] - c
         ax = d @ w
         rad = np.linalg.norm(d - ax[:, None] * w[None, :], axis=1)
@@ -300,10 +305,7 @@ def find_on_ring(ring: HingeRing, centre: FloatArray, axis: FloatArray, pred: Fl
     ks, js = np.nonzero(on)
     hit: tuple[int, int, float] | None = None
     for k, j in zip(ks.tolist(), js.tolist(), strict=True):
-        u = pred[k] - centre
-        u = u - float(u @ axis) * axis
-        v = radial[j]
-        ang = float(np.arctan2(float(axis @ np.cross(u, v)), float(u @ v)))
+        ang = turn_about(axis, pred[k] - centre, radial[j])
         if abs(ang) > max_turn_rad:
             continue
         if hit is not None:
